@@ -114,8 +114,8 @@ def test_fk_deflection_correction_solves_the_static_elastic_joint_equilibrium(tm
     make_run(root, duration_s=0.2, calibration=cal, write_calibration=True)
     spec, tool = load_robot("ur5e"), load_tool()
     q_motor = load_aligned(root).columns("robot", [f"actual_q_{i}" for i in range(6)])
-    df, meta = read_table(run_estimator(root, "fk"))      # default: on, the calibration has compliance
-    assert meta["estimator"]["info"]["deflection_compensated"] is True
+    df, meta = read_table(run_estimator(root, "fk", {"deflection_model": "static"}))   # on: the calibration
+    assert meta["estimator"]["info"]["deflection_compensated"] is True                  # has compliance
     q_link = df.select([f"q_{i}" for i in range(6)]).to_numpy()
     for k in (0, 50, 99):
         # the spring carries the gravity load: (q_motor - q_link) / C = g(q_link)
@@ -236,7 +236,7 @@ def test_builtin_configs_are_documented():
 
 def test_fk_dynamic_deflection_adds_the_inertial_load(tmp_path):
     from _aligned_run import joint_motion
-    from fusionctl_estimators.fk import smoothed_rates
+    from fusionctl.core.elastic import smoothed_rates
     from fusionctl.core.kinematics import RobotKinematics
 
     root = tmp_path / "run"
@@ -251,8 +251,8 @@ def test_fk_dynamic_deflection_adds_the_inertial_load(tmp_path):
     inner = slice(100, -100)
     np.testing.assert_allclose(qd[inner], qd_true[inner], rtol=1e-6, atol=1e-12)
     np.testing.assert_allclose(qdd[inner], qdd_true[inner], atol=2e-4)
-    static = read_table(run_estimator(root, "fk", label="static"))[0]
-    dyn = read_table(run_estimator(root, "fk", {"deflection_model": "dynamic"}, label="dyn"))[0]
+    static = read_table(run_estimator(root, "fk", {"deflection_model": "static"}, label="static"))[0]
+    dyn = read_table(run_estimator(root, "fk", label="dyn"))[0]      # the default
     qs = static.select([f"q_{i}" for i in range(6)]).to_numpy()
     qdyn = dyn.select([f"q_{i}" for i in range(6)]).to_numpy()
     kin = RobotKinematics(load_robot("ur5e"), cal, load_tool())

@@ -100,10 +100,12 @@ def test_calibration_meets_its_held_out_target(campaign, tmp_path):
         # the model's prediction of what the tracker sees, against the truth: below 50 um RMS
         assert cal["smr_vs_truth"]["3d"]["rmse_m"] < 50e-6, v["run"]
         assert nom["smr_vs_truth"]["3d"]["rmse_m"] > 2 * cal["smr_vs_truth"]["3d"]["rmse_m"]
-        # the TCP in base: the nominal model is a millimetre off; calibrated, what is left is the
-        # sensing unit's TCP mounting, which no reflector measurement can see
+        # the TCP in base: the nominal model is a millimetre off; calibrated, what varies along
+        # the path (elastic dynamics, encoder noise) stays below 30 um per axis, and a constant is
+        # left: the gauge the reflector cannot see, taken from the controller's model
         assert nom["tcp_vs_truth_base"]["3d"]["rmse_m"] > 5e-4
-        assert cal["tcp_vs_truth_base"]["3d"]["rmse_m"] < nom["tcp_vs_truth_base"]["3d"]["rmse_m"] / 2
+        assert cal["tcp_vs_truth_base"]["3d"]["rmse_m"] < nom["tcp_vs_truth_base"]["3d"]["rmse_m"] / 5
+        assert max(cal["tcp_vs_truth_base"][a]["std_m"] for a in "xyz") < 30e-6, v["run"]
     text = (tmp_path / "cal.toml").read_text()
     assert "gauge from the controller's TCP" in text and "[compliance]" in text and "[registration]" in text
 
@@ -150,3 +152,27 @@ def test_scores_with_the_calibrated_registration_agree_with_the_truth(campaign, 
     assert e["fk"]["axes"]["3d"]["rmse_m"] == pytest.approx(e["fk"]["truth"]["3d"]["rmse_m"], rel=0.35)
     metrics_json = json.loads((run / "evaluation" / "metrics.json").read_text())
     assert metrics_json["registration"]["fitted_on"] == ["calibration_f100_r01"]   # the runs the calibration was fitted on
+    # against the tracker the calibrated FK is unbiased: the tracker's TCP carries the SMR
+    # offset with the calibrated model's orientation (the controller's misses ~1 mrad of deflection)
+    assert max(abs(e["fk-cal"]["axes"][a]["mean_m"]) for a in "xyz") < 10e-6
+    # what separates tracker and truth scores is a constant: the gauge the tracker cannot see
+    # (joint 1's zero and height, the transform after joint 6), taken from the controller's
+    # model, whose residual (2e-5 rad or m per DH parameter) is ~0.1 mm at the TCP
+    for a in "xyz":
+        assert abs(e["fk-cal"]["truth"][a]["std_m"] - e["fk-cal"]["axes"][a]["std_m"]) < 10e-6
+    gauge = np.array([e["fk-cal"]["truth"][a]["mean_m"] - e["fk-cal"]["axes"][a]["mean_m"] for a in "xyz"])
+    assert np.linalg.norm(gauge) < 200e-6
+
+
+def test_a_calibration_registration_takes_the_orientation_from_its_model(campaign, tmp_path):
+    """The campaign passes the calibration file both as calibration and as registration; the
+    scores must be those of the registration's own model, not of the controller's orientation."""
+    _, runs = campaign
+    cal_file = tmp_path / "cal.toml"
+    calibrate_runs([runs["calibration_f100_r01"]], cal_file)
+    run = runs["triangle_f150_r02"]
+    run_estimator(run, "fk", label="fk-cal", calibration=cal_file)
+    alone = evaluate_run(run, registration=cal_file, estimators=["fk-cal"])
+    both = evaluate_run(run, registration=cal_file, calibration=cal_file, source="rpd", estimators=["fk-cal"])
+    assert both["registration"]["source"] == alone["registration"]["source"] == "fk"
+    assert both["estimators"]["fk-cal"]["axes"] == alone["estimators"]["fk-cal"]["axes"]

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fusionctl.core.identification import (CalibrationModel, chain_points, deflected_angles, identify,
-                                           parameter_names, select_parameters)
+from fusionctl.core.elastic import deflected_angles
+from fusionctl.core.identification import (CalibrationModel, chain_points, identify, parameter_names,
+                                           select_parameters)
 from fusionctl.core.kinematics import RobotKinematics, dh_forward
 from fusionctl.core.robot import Calibration
 from fusionctl.errors import EvaluationError

@@ -54,7 +54,7 @@ def test_rpd_fk_and_complementary_against_truth(sim_run):
     _run(run, "-e", "rpd", "-e", "fk", "--label", "rpd", "--label", "fk-nominal")
     _run(run, "-e", "fk", "--label", "fk-true-rigid", "--calibration", run / "true-rigid.toml")
     _run(run, "-e", "fk", "-e", "fk", "-e", "complementary", "--label", "fk-true", "--label", "fk-true-dyn",
-         "--label", "comp-true", "--set", "fk-true-dyn.deflection_model=dynamic",
+         "--label", "comp-true", "--set", "fk-true.deflection_model=static",
          "--set", "comp-true.deflection_model=dynamic", "--calibration", run / "true.toml")
     err = {lab: _errors(run, lab, truth) for lab in
            ("rpd", "fk-nominal", "fk-true-rigid", "fk-true", "fk-true-dyn", "comp-true")}
@@ -71,8 +71,9 @@ def test_rpd_fk_and_complementary_against_truth(sim_run):
     # the true DH deltas alone leave the gravity sag; with the true compliance FK is far better
     assert rms3["fk-true-rigid"] < rms3["fk-nominal"]
     assert rms3["fk-true"] < 0.3 * rms3["fk-nominal"]
-    # what remains is the sensing unit's mounting error (~0.1 mm, not in any calibration file)
-    assert rms3["fk-true"] < 0.25e-3
+    # what remains is the deflection under the corners' inertial load and encoder noise: tens of um
+    assert rms3["fk-true"] < 60e-6
+    assert rms3["fk-true-dyn"] < 0.8 * rms3["fk-true"]
     # the inertial load lowers the scatter; the filter then removes most encoder noise
     assert (std["fk-true-dyn"] < std["fk-true"]).all()
     assert (std["comp-true"] < 0.8 * std["fk-true-dyn"]).all()

@@ -384,20 +384,6 @@ def align_gauge(robot: RobotSpec, tool: Tool, cal: Calibration, q: np.ndarray, p
     return new, info
 
 
-def deflected_angles(kin: RobotKinematics, q_motor: np.ndarray, compliance: np.ndarray | None,
-                     iterations: int = 2) -> np.ndarray:
-    """Link-side angles q = q_motor - C g(q) by fixed-point iteration (the fk estimator's convention)."""
-    q_motor = np.atleast_2d(np.asarray(q_motor, float))
-    if compliance is None:
-        return q_motor
-    c = np.asarray(compliance, float)
-    q = q_motor.copy()
-    for _ in range(iterations):
-        g = np.array([kin.gravity_torque(qk) for qk in q])
-        q = q_motor - c * g
-    return q
-
-
 def with_registration(cal: Calibration, T_tracker_base: np.ndarray, smr_tool: np.ndarray) -> Calibration:
     """``cal`` carrying another registration."""
     return replace(cal, T_tracker_base=tuple(tuple(float(v) for v in row) for row in T_tracker_base),

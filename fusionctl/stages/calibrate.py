@@ -32,14 +32,14 @@ import polars as pl
 
 from fusionctl import __version__
 from fusionctl.core import metrics
-from fusionctl.core.identification import (GaugeAlignment, IdentificationResult, align_gauge, deflected_angles,
-                                           identify)
+from fusionctl.core import elastic
+from fusionctl.core.identification import GaugeAlignment, IdentificationResult, align_gauge, identify
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.robot import Calibration, RobotSpec, Tool
 from fusionctl.errors import ConfigError, EvaluationError, unknown_choice
 from fusionctl.io.atomic import write_text
 from fusionctl.robots import calibration_to_toml, load_robot
-from fusionctl.stages.evaluate import Q, TARGET_QD, TCP_POSE, RunInputs, _has, _numpy, load_inputs
+from fusionctl.stages.evaluate import Q, QD, TARGET_QD, TCP_POSE, RunInputs, _has, _numpy, load_inputs
 
 SMR_TRACKER = ("smr_tracker_x", "smr_tracker_y", "smr_tracker_z")
 GAUGES = ("auto", "controller", "none")
@@ -208,11 +208,15 @@ def validate_calibration(cal: Calibration, run_dirs: Sequence[str | Path], *, sp
     for d in run_dirs:
         inputs = load_inputs(d, calibration="none")
         robot_file = inputs.rd.aligned_stream("robot")
-        q = _numpy(inputs.robot, Q, robot_file)
+        q_motor = _numpy(inputs.robot, Q, robot_file)
+        qd = _numpy(inputs.robot, QD, robot_file) if _has(inputs.robot, QD) else None
+        t_s = (inputs.robot_t - inputs.robot_t[0]) * 1e-9
         doc: dict[str, Any] = {"run": inputs.name, "path": inputs.info.path, "feed_mm_s": inputs.info.feed_mm_s}
         for label, (kin, comp, T, s) in models.items():
-            def smr_tracker(qq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                ql = deflected_angles(kin, qq, None if comp is None else np.asarray(comp))
+            # the link angles as the fk estimator computes them (dynamic load)
+            q = elastic.link_angles(kin, t_s, q_motor, None if comp is None else np.asarray(comp), qd=qd)
+
+            def smr_tracker(ql: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
                 P = kin.poses(ql, "tool")
                 smr = P[:, :3, 3] + P[:, :3, :3] @ s
                 return smr @ T[:3, :3].T + T[:3, 3], P[:, :3, 3]

@@ -35,7 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from fusionctl import __version__
 from fusionctl.core import iso9283, metrics
-from fusionctl.core.identification import deflected_angles
+from fusionctl.core import elastic
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.noise import Segment, pooled_sigma, standstill_segments
 from fusionctl.core.registration import Registration, fit_registration
@@ -52,6 +52,7 @@ MIN_TRACKER_POINTS = 10
 MIN_STATIC_POINTS = 6
 Q = tuple(f"actual_q_{i}" for i in range(6))
 TCP_POSE = tuple(f"actual_TCP_pose_{i}" for i in range(6))
+QD = tuple(f"actual_qd_{i}" for i in range(6))
 TARGET_Q = tuple(f"target_q_{i}" for i in range(6))
 TARGET_QD = tuple(f"target_qd_{i}" for i in range(6))
 TARGET_TCP = tuple(f"target_TCP_pose_{i}" for i in range(3))
@@ -205,7 +206,6 @@ class SourcePoses:
     R: np.ndarray | None          # (N, 3, 3)
     q: np.ndarray | None          # (N, 6) when poses come from FK of interpolated angles
     kin: RobotKinematics | None = None
-    compliance: np.ndarray | None = None
     truth_p: np.ndarray | None = None
 
     def at(self, t_query_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -216,9 +216,7 @@ class SourcePoses:
             p = np.full((len(tq), 3), np.nan)
             R = np.full((len(tq), 3, 3), np.nan)
             if valid.any():
-                ql = deflected_angles(self.kin, qi[valid], self.compliance) if self.compliance is not None \
-                    else qi[valid]
-                T = self.kin.poses(ql, "tool")
+                T = self.kin.poses(qi[valid], "tool")
                 p[valid], R[valid] = T[:, :3, 3], T[:, :3, :3]
             if self.truth_p is not None:  # truth: positions as recorded, orientation by FK
                 p, v2 = metrics.interpolate(self.t_ns, self.truth_p, tq)
@@ -247,8 +245,10 @@ def source_poses(inputs: RunInputs, source: str) -> SourcePoses:
     if source == "fk":
         q = _numpy(inputs.robot, Q, robot_file)
         comp = inputs.calibration.joint_compliance if inputs.calibration is not None else None
-        return SourcePoses("fk", t, None, None, q, kin=inputs.kinematics,
-                           compliance=None if comp is None else np.asarray(comp))
+        if comp is not None:   # the link angles of the fk estimator's default (dynamic) model
+            qd = _numpy(inputs.robot, QD, robot_file) if _has(inputs.robot, QD) else None
+            q = elastic.link_angles(inputs.kinematics, (t - t[0]) * 1e-9, q, np.asarray(comp), qd=qd)
+        return SourcePoses("fk", t, None, None, q, kin=inputs.kinematics)
     if source == "truth":
         if inputs.truth is None:
             raise EvaluationError("source 'truth' needs truth.parquet (simulated runs only)", file=inputs.rd.truth)
@@ -670,10 +670,13 @@ def evaluate_run(run_dir: str | Path, *, mode: str | None = None, registration: 
     run_dir = Path(run_dir)
     if source not in SOURCES:
         raise unknown_choice("registration source", source, SOURCES)
-    if isinstance(registration, (str, Path)) and Path(registration).suffix == ".toml" and calibration is None:
-        # A calibration file's registration belongs to its calibrated FK: take the tool
-        # orientation from that model too (the controller's is off by up to mrad).
-        calibration, source = Path(registration), "fk"
+    if isinstance(registration, (str, Path)) and Path(registration).suffix == ".toml":
+        # A calibration file's registration belongs to its calibrated FK: the tool orientation
+        # that carries the SMR offset must come from that model too (the controller's is off
+        # by up to a mrad of unmodelled deflection: ~0.1 mm at the SMR's lever arm).
+        source = "fk"
+        if calibration is None:
+            calibration = Path(registration)
     inputs = load_inputs(run_dir, calibration=calibration)
     files = _estimate_files(inputs.rd, estimators)
     n_valid = int(np.all(np.isfinite(inputs.tracker_xyz), axis=1).sum())

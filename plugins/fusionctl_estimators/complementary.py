@@ -55,7 +55,7 @@ class ComplementaryEstimator(Estimator):
     """
 
     name = "complementary"
-    version = "1.0"
+    version = "1.1"
     requires = ("robot",)
 
     @dataclass(frozen=True)
@@ -87,7 +87,7 @@ class ComplementaryEstimator(Estimator):
         compensate_deflection: bool | None = param(
             None, doc="joint deflection correction of FK, as the fk estimator")
         deflection_model: Literal["static", "dynamic"] = param(
-            "static", doc="as the fk estimator: gravity only, or the full rigid-body load")
+            "dynamic", doc="as the fk estimator: the full rigid-body load, or gravity only")
         rate_lowpass_hz: float = param(
             20.0, unit="Hz", doc="as the fk estimator: low-pass of the rates of the dynamic model")
 

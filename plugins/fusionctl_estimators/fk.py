@@ -6,55 +6,12 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from scipy import signal
-
-from fusionctl.core.kinematics import RobotKinematics
+from fusionctl.core import elastic
 from fusionctl.errors import ConfigError
 from fusionctl.estimators import AlignedRun, Estimate, Estimator, RobotContext, param
 
 Q_COLUMNS = tuple(f"actual_q_{i}" for i in range(6))
 QD_COLUMNS = tuple(f"actual_qd_{i}" for i in range(6))
-
-
-def deflected_q(kin: RobotKinematics, q_motor: np.ndarray, compliance: np.ndarray,
-                qd: np.ndarray | None = None, qdd: np.ndarray | None = None,
-                iterations: int = 3) -> np.ndarray:
-    """Link-side angles of an elastic-joint arm: q = q_motor − C τ(q) (rad).
-
-    The joint spring carries the load torque τ: the gravity torque g(q)
-    (RobotKinematics.gravity_torque, the torque that holds the arm) when ``qd``/``qdd`` are
-    None, else the rigid-body inverse dynamics M(q) q̈ + C(q, q̇) q̇ + g(q) with the encoder
-    rates standing in for the link rates. So the link lags and sags against the motor by
-    C τ. Solved by fixed-point iteration from q = q_motor; with C·∂τ/∂q ~ 1e-3 each
-    iteration shrinks the error a thousandfold.
-    """
-    q_motor = np.atleast_2d(np.asarray(q_motor, dtype=float))
-    c = np.asarray(compliance, dtype=float)
-    q = q_motor.copy()
-    for _ in range(iterations):
-        if qd is None:
-            tau = np.array([kin.gravity_torque(qk) for qk in q])
-        else:
-            tau = np.array([kin.inverse_dynamics(q[k], qd[k], qdd[k]) for k in range(q.shape[0])])
-        q = q_motor - c * tau
-    return q
-
-
-def smoothed_rates(t_s: np.ndarray, q: np.ndarray, qd: np.ndarray | None,
-                   lowpass_hz: float) -> tuple[np.ndarray, np.ndarray]:
-    """Joint rates (rad/s) and accelerations (rad/s²) from encoder samples, zero-phase filtered.
-
-    q̇ is ``qd`` when given (RTDE actual_qd) else dq/dt; q̈ = dq̇/dt. Both are passed forwards
-    and backwards through a 2nd-order Butterworth low-pass at ``lowpass_hz`` (on the mean
-    sample rate), which removes the differentiated encoder noise without delaying corners.
-    """
-    rate = qd if qd is not None else np.gradient(q, t_s, axis=0)
-    acc = np.gradient(rate, t_s, axis=0)
-    fs = (t_s.shape[0] - 1) / (t_s[-1] - t_s[0])
-    if lowpass_hz >= 0.5 * fs or t_s.shape[0] < 16:
-        return rate, acc
-    sos = signal.butter(2, lowpass_hz, fs=fs, output="sos")
-    return signal.sosfiltfilt(sos, rate, axis=0), signal.sosfiltfilt(sos, acc, axis=0)
 
 
 def link_angles(aligned: AlignedRun, robot: RobotContext, compensate: bool | None,
@@ -70,13 +27,11 @@ def link_angles(aligned: AlignedRun, robot: RobotContext, compensate: bool | Non
     if compliance is None:
         raise ConfigError("compensate_deflection = true needs a calibration with a [compliance] "
                           "table (rad_per_nm); pass one with --calibration", key="compensate_deflection")
-    if model == "dynamic":
-        t = (t_ns - t_ns[0]) * 1e-9
-        df = aligned.stream("robot")
-        qd = aligned.columns("robot", QD_COLUMNS) if all(c in df.columns for c in QD_COLUMNS) else None
-        qd, qdd = smoothed_rates(t, q, qd, lowpass_hz)
-        return t_ns, deflected_q(robot.kinematics, q, np.asarray(compliance), qd, qdd), True
-    return t_ns, deflected_q(robot.kinematics, q, np.asarray(compliance)), True
+    df = aligned.stream("robot")
+    qd = aligned.columns("robot", QD_COLUMNS) if all(c in df.columns for c in QD_COLUMNS) else None
+    q_link = elastic.link_angles(robot.kinematics, (t_ns - t_ns[0]) * 1e-9, q, np.asarray(compliance), qd=qd,
+                                 model=model, lowpass_hz=lowpass_hz)
+    return t_ns, q_link, True
 
 
 class FKEstimator(Estimator):
@@ -88,7 +43,7 @@ class FKEstimator(Estimator):
     """
 
     name = "fk"
-    version = "1.1"
+    version = "1.2"
     requires = ("robot",)
 
     @dataclass(frozen=True)
@@ -97,7 +52,8 @@ class FKEstimator(Estimator):
             None, doc="subtract the joint deflection C tau before FK; unset = on when the calibration "
                       "carries joint_compliance")
         deflection_model: Literal["static", "dynamic"] = param(
-            "static", doc="tau = gravity torque g(q) (static) or M(q) qdd + C(q, qd) qd + g(q) (dynamic)")
+            "dynamic", doc="tau = M(q) qdd + C(q, qd) qd + g(q) of the moving arm (dynamic) or the gravity "
+                           "torque g(q) alone (static; equal at rest)")
         rate_lowpass_hz: float = param(
             20.0, unit="Hz", doc="zero-phase low-pass of the encoder rates used by the dynamic model")
 
