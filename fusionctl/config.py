@@ -48,6 +48,52 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"invalid TOML: {msg}", file=path, line=line) from None
 
 
+_HEADER_RE = re.compile(r"^\s*\[\[?\s*([A-Za-z0-9_.\-\"]+)\s*\]\]?")
+
+
+def key_line(text: str, section: str, key: str | None, nth: int = 0) -> int | None:
+    """Best-effort 1-based line of ``key`` in table ``section`` of the TOML ``text``
+    (``""``: the top level; the ``nth`` one, 1-based, of an array of tables; ``key`` None:
+    the table's header). A key the text does not spell out gives its table's header line;
+    None when nothing is found. For error messages, which name a line where they can.
+    """
+    if not text:
+        return None
+    lines = text.splitlines()
+    start, count, header = 0, 0, None
+    if section:
+        for i, line in enumerate(lines):
+            m = _HEADER_RE.match(line)
+            if m and m.group(1) == section:
+                count += 1
+                if nth <= 1 or count == nth:
+                    start, header = i, i + 1
+                    if key is None:
+                        return i + 1
+                    break
+        else:
+            start = 0
+    if key is None:
+        return None
+    pat = re.compile(rf"(^|[{{,\s]){re.escape(key)}\s*=")
+    for i in range(start + (1 if section else 0), len(lines)):
+        line = lines[i]
+        m = _HEADER_RE.match(line)
+        if m and i > start and section:
+            if not m.group(1).startswith(section + "."):
+                break
+        if not section and m:
+            break
+        if pat.search(line.split("#", 1)[0]):
+            return i + 1
+    if not section:  # a top-level table given as [key]
+        for i, line in enumerate(lines):
+            m = _HEADER_RE.match(line)
+            if m and m.group(1) == key:
+                return i + 1
+    return header    # a defaulted key: the line of its table
+
+
 def config_hash(obj: Any) -> str:
     """A stable SHA-256 of a config (dataclass or JSON-like), for caching and metadata."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):

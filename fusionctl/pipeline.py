@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from fusionctl.config import build_config, load_toml
+from fusionctl.config import key_line as _line_of
 from fusionctl.errors import ConfigError, nearest
 
 NONE = "none"   # an estimator's calibration: the robot's nominal model, no calibration file
@@ -412,48 +413,6 @@ def _check_estimators(pipe: Pipeline, text: str) -> None:
             key = f"{where}.config.{exc.key}" if exc.key else f"{where}.config"
             raise ConfigError(exc.message, file=pipe.file, key=key,
                               line=_line_of(text, "estimators", exc.key, e.index) if exc.key else None) from None
-
-
-_HEADER_RE = re.compile(r"^\s*\[\[?\s*([A-Za-z0-9_.\-\"]+)\s*\]\]?")
-
-
-def _line_of(text: str, section: str, key: str | None, nth: int = 0) -> int | None:
-    """Best-effort 1-based line of ``key`` in table ``section`` (the ``nth`` one of an array of tables)."""
-    if not text:
-        return None
-    lines = text.splitlines()
-    start, count, header = 0, 0, None
-    if section:
-        for i, line in enumerate(lines):
-            m = _HEADER_RE.match(line)
-            if m and m.group(1) == section:
-                count += 1
-                if nth <= 1 or count == nth:
-                    start, header = i, i + 1
-                    if key is None:
-                        return i + 1
-                    break
-        else:
-            start = 0
-    if key is None:
-        return None
-    pat = re.compile(rf"(^|[{{,\s]){re.escape(key)}\s*=")
-    for i in range(start + (1 if section else 0), len(lines)):
-        line = lines[i]
-        m = _HEADER_RE.match(line)
-        if m and i > start and section:
-            if not m.group(1).startswith(section + "."):
-                break
-        if not section and m:
-            break
-        if pat.search(line.split("#", 1)[0]):
-            return i + 1
-    if not section:  # a top-level table given as [key]
-        for i, line in enumerate(lines):
-            m = _HEADER_RE.match(line)
-            if m and m.group(1) == key:
-                return i + 1
-    return header    # a defaulted key: the line of its table
 
 
 def pipeline_summary(pipe: Pipeline) -> dict[str, Any]:

@@ -274,11 +274,15 @@ def test_existing_runs_by_glob_with_leave_one_out(tmp_path, log):
         'name = "lab"\n[runs]\nglob = "recordings/circle_*"\n[registration]\nmode = "leave-one-out"\n'
         '[[estimators]]\nname = "rpd"\n')
     pipe = load_pipeline(tmp_path / "lab.toml", check_estimators=False)
+    before = (h.snapshot(recordings), sorted(recordings.rglob("*")))
     s = run_campaign(pipe, tmp_path / "out", stages=h.fake_stages(), jobs=1)
     assert s.ok, s.failed
     assert sorted(s.runs) == ["circle_f150_r01", "circle_f150_r02", "circle_f150_r03"]
-    reg1 = json.loads((recordings / "circle_f150_r01" / "evaluation" / "registration.json").read_text())
-    reg2 = json.loads((recordings / "circle_f150_r02" / "evaluation" / "registration.json").read_text())
+    # The recordings lie outside --root: processed as copies in the root, left as they were.
+    assert (h.snapshot(recordings), sorted(recordings.rglob("*"))) == before
+    out = tmp_path / "out"
+    reg1 = json.loads((out / "circle_f150_r01" / "evaluation" / "registration.json").read_text())
+    reg2 = json.loads((out / "circle_f150_r02" / "evaluation" / "registration.json").read_text())
     # Each run's registration comes from the other repetitions, so no two are the same.
     assert reg1["mode"] == "leave-one-out" and reg1["reg"] != reg2["reg"]
     assert (tmp_path / "out" / "report" / "index.html").is_file()

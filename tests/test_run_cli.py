@@ -21,6 +21,7 @@ from fusionctl.estimators import registry
 from fusionctl.io.parquet import read_table, write_table
 from fusionctl.robots import calibration_to_toml
 from fusionctl.stages.run import Job, merge_values, run_batch, run_estimator
+from fusionctl_estimators.fk import FKEstimator
 
 BAD_PLUGINS = '''
 from dataclasses import dataclass
@@ -111,8 +112,8 @@ def test_run_two_estimators_writes_both_with_metadata(run_a):
     df, meta = read_table(run_a / "estimates" / "fk.parquet", schema="estimate")
     assert meta["schema"] == "estimate"
     e = meta["estimator"]
-    assert (e["name"], e["label"], e["version"], e["package"]) == ("fk", "fk", "1.1", "fusionctl")
-    assert e["config"] == {"compensate_deflection": None, "deflection_model": "static", "rate_lowpass_hz": 20.0}
+    assert (e["name"], e["label"], e["version"], e["package"]) == ("fk", "fk", FKEstimator.version, "fusionctl")
+    assert e["config"] == {"compensate_deflection": None, "deflection_model": "dynamic", "rate_lowpass_hz": 20.0}
     assert e["config_hash"] == meta["config_hash"] and len(e["config_hash"]) == 64
     assert meta["source_sha256"] == {"aligned/robot.parquet": _sha(run_a / "aligned" / "robot.parquet")}
     assert df.height == 300

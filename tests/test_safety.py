@@ -165,7 +165,7 @@ def markup_run(golden_campaign, tmp_path_factory, plugins):
     (run / "raw" / "tracker.csv").rename(tracker)
     doc = (run / "run.toml").read_text()
     doc = doc.replace('file = "raw/tracker.csv"', f'file = "raw/{tracker.name}"')
-    doc = doc.replace('path = "triangle"', f'path = "triangle {IMG}"')   # no "/": see the xfail below
+    doc = doc.replace('path = "triangle"', f'path = "triangle {IMG}"')   # a "/": see ..._of_a_run_path_with_a_slash
     doc = re.sub(r"(?m)^description = .*$", f"description = {json.dumps('rep ' + XSS)}", doc, count=1)
     (run / "run.toml").write_text(doc)
     steps = [("ingest", run), ("run", run, "-e", "rpd", "-e", "noted", "--set", f"noted.note={XSS}"),
@@ -194,9 +194,6 @@ def test_campaign_report_escapes_run_names(markup_run):
     assert "&lt;img src=x onerror=alert(2)&gt;" in html
 
 
-@pytest.mark.xfail(strict=True, reason="the campaign report names its figure files after the run's path "
-                                        "(figures/bars_<path>@<feed>.png): a '/' in run.toml's path crashes it "
-                                        "with FileNotFoundError")
 def test_campaign_report_of_a_run_path_with_a_slash(markup_run, tmp_path):
     root, run = markup_run
     copy = tmp_path / "campaign"
@@ -209,6 +206,23 @@ def test_campaign_report_of_a_run_path_with_a_slash(markup_run, tmp_path):
     res = invoke("report", copy, "--runs", "none")
     assert res.exit_code == 0, res.output
     assert all(p.parent == copy / "report" / "figures" for p in (copy / "report").rglob("*.png"))
+    html = (copy / "report" / "index.html").read_text(encoding="utf-8")
+    assert "lab/triangle at 150 mm/s" in html                                # the real name is shown
+    links = re.findall(r'href="(figures/[^"]+\.png)"', html)
+    assert "figures/overview.png" in links and any(link.startswith("figures/bars_lab-triangle@150-")
+                                                   for link in links)
+    assert all((copy / "report" / link).is_file() for link in links)
+
+
+def test_figure_file_names_are_safe_and_distinct():
+    from fusionctl.report.aggregate import file_slug
+
+    names = ["lab/triangle@150", "lab-triangle@150", "lab triangle@150", "lab\\triangle@150", "../../x",
+             ".hidden", "/", "", IMG]
+    slugs = [file_slug(n) for n in names]
+    assert len(set(slugs)) == len(names)                                    # no two collide
+    assert all(re.fullmatch(r"[A-Za-z0-9_@-][A-Za-z0-9._@-]*", s) for s in slugs), slugs
+    assert slugs[0].startswith("lab-triangle@150-") and file_slug(names[0]) == slugs[0]   # stable
 
 
 # --------------------------------------------------------------------------- paths in configs
@@ -269,9 +283,6 @@ def test_a_simulated_path_name_cannot_name_a_path(tmp_path):
     assert listing(tmp_path) == []
 
 
-@pytest.mark.xfail(strict=True, reason="[runs] folders are processed in place: the campaign writes streams/, "
-                                        "aligned/, estimates/, evaluation/ and .fusionctl/ into run folders "
-                                        "outside --root (a design decision for the campaign: refuse, or copy in)")
 def test_a_pipeline_cannot_make_the_campaign_write_outside_its_root(golden_campaign, tmp_path):
     elsewhere = copy_run(golden_campaign, tmp_path / "elsewhere" / SCORED_RUN)
     pipe = tmp_path / "p.toml"
@@ -282,6 +293,12 @@ def test_a_pipeline_cannot_make_the_campaign_write_outside_its_root(golden_campa
     res = invoke("campaign", pipe, "--root", tmp_path / "root")
     assert res.exit_code in (0, 2), res.output
     assert listing(elsewhere) == before
+    # the decision (docs/campaign.md): the run is copied into the root and processed there
+    copy = tmp_path / "root" / SCORED_RUN
+    assert res.exit_code == 0 and (copy / "evaluation" / "metrics.json").is_file()
+    assert f"run '{SCORED_RUN}' lies outside --root" in res.stderr
+    summary = json.loads((tmp_path / "root" / "campaign-summary.json").read_text())
+    assert summary["runs"][SCORED_RUN]["source"] == str(elsewhere.resolve())
 
 
 # --------------------------------------------------------------------------- no pickle, no eval
@@ -445,9 +462,15 @@ def test_campaign_contains_raising_and_crashing_plugins(contained_campaign):
     _check_inert((root / "report" / "index.html").read_text(encoding="utf-8"))
 
 
-@pytest.mark.xfail(strict=True, reason="the campaign report shows a 'partial' run as ok and lists no failed "
-                                        "estimator stage (campaign-summary.json has them)")
 def test_campaign_report_lists_failed_plugins_escaped(contained_campaign):
     root, _ = contained_campaign
     html = (root / "report" / "index.html").read_text(encoding="utf-8")
     assert "the model diverged &lt;script&gt;alert(1)&lt;/script&gt;" in html and "estimate-crash" in html
+    rows = re.findall(r'<tr data-stage="([^"]*)" data-run="([^"]*)"><td>[^<]*</td><td>[^<]*</td><td>([^<]*)</td>',
+                      html)
+    assert sorted((stage, run) for stage, run, _ in rows) == [("estimate-boom", SCORED_RUN),
+                                                              ("estimate-crash", SCORED_RUN)]
+    assert any("died" in msg for stage, _, msg in rows if stage == "estimate-crash")
+    # the run is shown as it is: scored (in the tables), but partial
+    assert re.search(rf'<tr data-run="{SCORED_RUN}">.*?<td class="status-partial">partial</td>', html, re.S)
+    assert "1 partial" in html and re.search(r'<tr data-group="[^"]*" data-estimator="fk">', html)

@@ -50,6 +50,13 @@ class Progress:
         self._states[node.id] = state.status
         self._draw()
 
+    def note(self, text: str) -> None:
+        """A message on a line of its own, above the progress line."""
+        self.stream.write("\r\x1b[K" + text + "\n")
+        self.stream.flush()
+        if self._drawn:
+            self._draw(force=True)
+
     def tick(self) -> None:
         """Redraw while nothing changes (elapsed time and ETA move on)."""
         self._draw()

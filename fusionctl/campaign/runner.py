@@ -10,7 +10,8 @@ Campaign graph (docs/campaign.md):
 Runs whose run.toml path is ``calibration`` (or that ``[calibrate] runs`` names) are
 reference runs: ingested and used for the calibration and registration fits, never
 scored. A root belongs to one pipeline (``<root>/.fusionctl/campaign.json``); one
-campaign at a time may work on it (a lock file).
+campaign at a time may work on it (a lock file). Nothing is written outside the root: a
+``[runs]`` folder outside it is copied in (its inputs) and processed there (``copyin``).
 """
 
 from __future__ import annotations
@@ -27,12 +28,12 @@ from pathlib import Path
 from typing import Any
 
 from fusionctl import __version__
-from fusionctl.campaign import cache
+from fusionctl.campaign import cache, copyin
 from fusionctl.campaign.executors import make_executor
 from fusionctl.campaign.graph import OK, Node, NodeState, run_graph
 from fusionctl.campaign.plugins import plugin_identity
 from fusionctl.campaign.tasks import StageFunctions, default_stages
-from fusionctl.config import config_hash
+from fusionctl.config import config_hash, key_line
 from fusionctl.errors import ConfigError, FusionError, OutputExistsError
 from fusionctl.io.atomic import clean_temporaries, write_text
 from fusionctl.pipeline import (FIT, NONE, Pipeline, check_calibrate_options, check_estimators, check_simulate,
@@ -62,6 +63,8 @@ class RunPlan:
     simulated: bool = False       # made by this campaign's [simulate] (run.toml exists only after)
     info: Any = None              # RunInfo once run.toml was read
     error: str | None = None      # run.toml unreadable
+    source: Any = None            # copyin.Source: a run folder outside the root, processed as a copy in ``dir``
+    copied: list[str] = field(default_factory=list)   # its input files copied by this invocation
 
     def load(self) -> Any:
         """run.toml's RunInfo (read once); raises the ConfigError when it cannot be read."""
@@ -137,7 +140,7 @@ def run_campaign(pipeline: str | Path | Pipeline, root: str | Path, *, jobs: int
         check_estimators(pipe)
         check_calibrate_options(pipe)
     if pipe.simulate is None:
-        runs = discover_runs(pipe)
+        runs = discover_runs(pipe, root)
     else:
         runs = simulated_runs(pipe, root, marker.get("simulated_runs") if cached else None)
     check_root(pipe, root, runs)
@@ -153,6 +156,7 @@ def run_campaign(pipeline: str | Path | Pipeline, root: str | Path, *, jobs: int
             if marker != new_marker:
                 write_text(cache.state_dir(root) / MARKER, json.dumps(new_marker, indent=1) + "\n")
             _clean_state_temporaries(root)
+            copy_in(runs, progress)
             for run in runs:
                 if run.dir.is_dir():
                     clean_temporaries(run.dir)
@@ -200,26 +204,73 @@ def run_campaign(pipeline: str | Path | Pipeline, root: str | Path, *, jobs: int
 # ---------------------------------------------------------------- runs and root
 
 
-def discover_runs(pipe: Pipeline) -> list[RunPlan]:
-    """The run directories a ``[runs]`` table names (folders, then glob matches), checked."""
+def discover_runs(pipe: Pipeline, root: Path | None = None) -> list[RunPlan]:
+    """The run directories a ``[runs]`` table names (folders, then glob matches), checked.
+
+    With ``root``, a run folder outside it is planned as a copy ``<root>/<name>`` of it
+    (``RunPlan.source``; ``copy_in`` makes the copy); else every run is processed in place.
+    """
     base = pipe.file.parent
-    found: list[Path] = []
+    found: list[tuple[Path, copyin.Source]] = []   # each folder, with how the pipeline named it
     assert pipe.runs is not None
-    for folder in pipe.runs.folders:
+    text = _pipeline_text(pipe)
+    folders_line, glob_line = key_line(text, "runs", "folders"), key_line(text, "runs", "glob")
+    for i, folder in enumerate(pipe.runs.folders):
         p = (base / folder).resolve()
         if not (p / "run.toml").is_file():
             raise ConfigError(f"'{folder}' is not a run directory (no run.toml in {p})", file=pipe.file,
-                              key="runs.folders")
-        found.append(p)
+                              key=f"runs.folders[{i}]", line=folders_line)
+        found.append((p, copyin.Source(p, f"runs.folders[{i}]", folder, folders_line)))
     if pipe.runs.glob:
         pattern = pipe.runs.glob if os.path.isabs(pipe.runs.glob) else str(base / pipe.runs.glob)
         matches = [Path(m).resolve() for m in sorted(_glob.glob(pattern))]
         matches = [m for m in matches if (m / "run.toml").is_file()]
         if not matches:
             raise ConfigError(f"glob '{pipe.runs.glob}' matches no run directory (folders with a run.toml) "
-                              f"under {base}", file=pipe.file, key="runs.glob")
-        found.extend(m for m in matches if m not in found)
-    return _run_plans(pipe, found)
+                              f"under {base}", file=pipe.file, key="runs.glob", line=glob_line)
+        known = {f for f, _ in found}
+        found.extend((m, copyin.Source(m, "runs.glob", str(m), glob_line)) for m in matches if m not in known)
+    plans = _run_plans(pipe, [f for f, _ in found])
+    if root is None:
+        return plans
+    root = root.resolve()
+    for plan, (folder, src) in zip(plans, found):
+        if folder.is_relative_to(root):
+            continue
+        copy = root / folder.name
+        copyin.check_copy(src, copy, plan.info, file=pipe.file)
+        plan.source, plan.dir = src, copy
+        plan.info = None               # read again from the copy once it is made
+    return plans
+
+
+def copy_in(runs: list[RunPlan], progress: Any = None) -> None:
+    """Make or update the copies of the runs that lie outside the root (``RunPlan.source``)."""
+    from fusionctl.rundir import read_run_toml
+
+    note = getattr(progress, "note", None)
+    for r in runs:
+        if r.source is None:
+            continue
+        info = None
+        with contextlib.suppress(FusionError):   # an unreadable run.toml is copied as it is: ingest reports it
+            info = read_run_toml(r.source.dir)
+        r.copied = copyin.sync_copy(r.source.dir, r.dir, info)
+        if r.copied and note is not None:
+            note(copy_message(r.name, r.source.dir, r.dir, len(r.copied)))
+
+
+def copy_message(name: str, src: Path | str, copy: Path | str, n: int) -> str:
+    """One line saying that (and where) input files of a run outside the root were copied in."""
+    return (f"run '{name}' lies outside --root: {n} input file(s) copied from {src} to {copy}, "
+            "where it is processed; the source folder is only read")
+
+
+def _pipeline_text(pipe: Pipeline) -> str:
+    try:
+        return pipe.file.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return ""
 
 
 def simulated_runs(pipe: Pipeline, root: Path, known: list | None = None) -> list[RunPlan]:
@@ -523,8 +574,10 @@ def write_campaign_json(pipe: Pipeline, root: Path, runs: list[RunPlan]) -> None
     runs) and ``<root>/pipeline.toml`` (a copy of the pipeline file)."""
     def entry(r: RunPlan) -> dict[str, Any]:
         rel = r.dir.relative_to(root).as_posix() if r.dir.is_relative_to(root) else str(r.dir)
-        return {"name": r.name, "dir": rel, "path": r.path, "feed_mm_s": r.feed_mm_s,
-                "repetition": r.repetition}
+        doc = {"name": r.name, "dir": rel, "path": r.path, "feed_mm_s": r.feed_mm_s, "repetition": r.repetition}
+        if r.source is not None:
+            doc["source"] = str(r.source.dir)
+        return doc
 
     doc = {"name": pipe.name, "description": pipe.description, "pipeline": str(pipe.file),
            "fusionctl_version": __version__,
@@ -566,7 +619,10 @@ def _summary(pipe: Pipeline, root: Path, nodes: list[Node], states: dict[str, No
     run_doc: dict[str, dict[str, Any]] = {}
     for r in runs:
         run_doc[r.name] = {"status": "ok", "dir": str(r.dir), "reference": r.reference, "error": None,
-                           "errors": [], "stages": {}}
+                           "errors": [], "stages": {},
+                           # a run folder outside the root: processed as the copy in "dir"
+                           "source": str(r.source.dir) if r.source is not None else None,
+                           "copied_files": len(r.copied)}
     camp: dict[str, dict[str, Any]] = {}
     failed = []
     tbs: dict[str, str] = {}

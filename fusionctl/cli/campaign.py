@@ -13,8 +13,14 @@ class CampaignFailed(FusionError):
     """Some stages of the campaign failed (each was listed above); exit status 1."""
 
 
-def print_summary(summary, *, as_json: bool) -> None:
-    """The summary on stdout (text or JSON); each failure on stderr, one line each."""
+def print_summary(summary, *, as_json: bool, copies_noted: bool = False) -> None:
+    """The summary on stdout (text or JSON); each failure, and each run copied into the root
+    (unless the progress display said so already), on stderr, one line each."""
+    from fusionctl.campaign.runner import copy_message
+
+    for name, r in summary.runs.items():
+        if not copies_noted and r.get("source") and r.get("copied_files"):
+            click.echo(copy_message(name, r["source"], r["dir"], r["copied_files"]), err=True)
     for f in summary.failed:
         where = f["run"] or "campaign"
         click.secho(f"failed: {where}, {f['stage']}: {f['error']}", fg="red", err=True)
@@ -68,7 +74,7 @@ def command(ctx: click.Context, pipeline: str, root: str, jobs: int | None, exec
     if debug:
         for node_id, tb in summary.tracebacks.items():
             click.echo(f"--- {node_id}\n{tb}", err=True)
-    print_summary(summary, as_json=as_json)
+    print_summary(summary, as_json=as_json, copies_noted=progress is not None)
     if not summary.ok:
         raise CampaignFailed(f"{len(summary.failed)} stage(s) failed; see {summary.root / 'campaign-summary.json'}")
 

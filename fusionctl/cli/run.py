@@ -48,7 +48,8 @@ def command(run_dirs, names, set_pairs, config_file, labels, calibration, robot)
     for name in names:
         reg.info(name)   # unknown name -> exit 2 before anything runs
     file_doc = load_toml(config_file) if config_file else None
-    jobs = merge_values(list(zip(names, labels)), file_doc, parse_set_pairs(set_pairs), reg)
+    jobs = merge_values(list(zip(names, labels)), file_doc, parse_set_pairs(set_pairs), reg,
+                        file=config_file)
     tty = sys.stderr.isatty()
 
     def progress(out: Outcome) -> None:

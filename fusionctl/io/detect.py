@@ -11,34 +11,36 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fusionctl.errors import DataError, unknown_choice
+from fusionctl.config import build_config, key_line
+from fusionctl.errors import ConfigError, DataError, unknown_choice
 from fusionctl.io import optical, rosbag, rtde, text, tracker, xsens
 from fusionctl.io.stream import Stream
 
 
 @dataclass(frozen=True)
 class Format:
-    """A raw format: the stream kinds it can hold and its reader."""
+    """A raw format: the stream kinds it can hold, its reader and the reader's options class."""
 
     name: str
     kinds: tuple[str, ...]
     description: str
     reader: Callable[[Path, str, dict[str, Any]], Stream]
+    options: type          # the typed [devices.<name>.options] of run.toml (a config dataclass)
 
 
 FORMATS: dict[str, Format] = {f.name: f for f in (
     Format("rtde", ("robot",), "UR RTDE CSV (official client or SDU ur_rtde)",
-           lambda p, k, o: rtde.read(p, o)),
+           lambda p, k, o: rtde.read(p, o), rtde.RtdeOptions),
     Format("xsens", ("imu",), "Xsens MT Manager text export",
-           lambda p, k, o: xsens.read(p, o)),
+           lambda p, k, o: xsens.read(p, o), xsens.XsensOptions),
     Format("optical-daq", ("optical",), "optical speed sensor DAQ log (time, distance per sensor)",
-           lambda p, k, o: optical.read(p, o)),
+           lambda p, k, o: optical.read(p, o), optical.OpticalOptions),
     Format("tracker-csv", ("tracker",), "laser tracker timed CSV (Time;X;Y;Z)",
-           lambda p, k, o: tracker.read(p, o, format="tracker-csv")),
+           lambda p, k, o: tracker.read(p, o, format="tracker-csv"), tracker.TrackerOptions),
     Format("tracker-points", ("tracker",), "laser tracker point export (id x y z)",
-           lambda p, k, o: tracker.read(p, o, format="tracker-points")),
+           lambda p, k, o: tracker.read(p, o, format="tracker-points"), tracker.TrackerOptions),
     Format("rosbag", ("robot", "imu"), "ROS 2 bag or MCAP file (JointState, Imu)",
-           lambda p, k, o: rosbag.read(p, k, o)),
+           lambda p, k, o: rosbag.read(p, k, o), rosbag.RosbagOptions),
 )}
 
 
@@ -46,6 +48,19 @@ def get(name: str, **where) -> Format:
     if name not in FORMATS:
         raise unknown_choice("format", name, FORMATS, **where)
     return FORMATS[name]
+
+
+def check_options(fmt: str, device: str, options: dict[str, Any], *, file: str | Path,
+                  text: str = "") -> None:
+    """The reader options ``[devices.<device>.options]`` of run.toml ``file`` (TOML ``text``,
+    for line numbers) against format ``fmt``'s typed options, before any raw file is read.
+    ConfigError naming run.toml, the line and the key ``devices.<device>.options.<key>``."""
+    section = f"devices.{device}.options"
+    try:
+        build_config(get(fmt).options, options, source=f"[{section}] of format '{fmt}'")
+    except ConfigError as exc:
+        key = f"{section}.{exc.key}" if exc.key else section
+        raise ConfigError(exc.message, file=file, key=key, line=key_line(text, section, exc.key)) from None
 
 
 def detect(path: str | Path) -> str:

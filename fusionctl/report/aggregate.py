@@ -9,6 +9,8 @@ core.metrics does not aggregate (mean and sample std over repetitions likewise).
 
 from __future__ import annotations
 
+import hashlib
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -57,6 +59,12 @@ class Group:
         return f"{self.path}@{self.feed_mm_s:g}" if self.feed_mm_s is not None else self.path
 
     @property
+    def file_key(self) -> str:
+        """``key`` made safe for a file name, URL and HTML id: a slug of it plus a short hash of
+        the real key, so two keys never share a file ('lab/triangle@150' -> 'lab-triangle@150-1a2b3c4d')."""
+        return file_slug(self.key)
+
+    @property
     def title(self) -> str:
         return f"{self.path} at {self.feed_mm_s:g} mm/s" if self.feed_mm_s is not None else self.path
 
@@ -82,6 +90,15 @@ class Aggregate:
 
     def groups_of(self, path: str) -> list[Group]:
         return [g for g in self.groups if g.path == path]
+
+
+def file_slug(name: str, max_len: int = 40) -> str:
+    """A file-name-safe form of any user string: its letters, digits and ``._@-`` (other runs of
+    characters as one '-', at most ``max_len`` of them, no leading '.' or '-') and 8 hex digits
+    of its SHA-256, which tell apart names whose slugs agree."""
+    slug = re.sub(r"[^A-Za-z0-9._@-]+", "-", name)[:max_len].strip(".-")
+    digest = hashlib.sha256(name.encode("utf-8", "surrogatepass")).hexdigest()[:8]
+    return f"{slug}-{digest}" if slug else digest
 
 
 def _num(v: Any) -> float | None:

@@ -672,7 +672,7 @@ def run_figures(data: RunData) -> list[Figure]:
 @_draw
 def group_bars(group, ref: str = "tracker") -> Figure:
     """RMSE and maxAE per axis for one path and feed, mean over repetitions with their spread."""
-    meta = Figure(f"bars_{group.key}", f"{group.title}: RMSE and maxAE over {len(group.runs)} repetition(s)")
+    meta = Figure(f"bars_{group.file_key}", f"{group.title}: RMSE and maxAE over {len(group.runs)} repetition(s)")
     names = [n for n in group.estimators if group.stats.get(ref, {}).get(n)]
     if not names:
         meta.reason = f"No metrics against the {ref} in this group."

@@ -435,10 +435,10 @@ def render_campaign(camp, agg, figures: list) -> str:
         iso_keys = [k for k in _ISO_ORDER if k in iso_keys] + sorted(k for k in iso_keys if k not in _ISO_ORDER)
         iso_rows = [{"name": n, "cells": [_iso_stat(k, g.iso.get(n, {}).get(k)) for k in iso_keys]}
                     for n in g.estimators if g.iso.get(n)]
-        fig = next((f for f in figures if f.id == f"bars_{g.key}"), None)
+        fig = next((f for f in figures if f.id == f"bars_{g.file_key}"), None)
         group_rows.append({"group": g, "rows": est_rows, "figure": fig,
                            "iso_heads": [_iso_head(k) for k in iso_keys], "iso_rows": iso_rows,
-                           "anchor": "g-" + quote(g.key, safe="")})
+                           "anchor": "g-" + g.file_key})
     runs = []
     for r in camp.runs:
         rmse = {}
@@ -450,9 +450,13 @@ def render_campaign(camp, agg, figures: list) -> str:
     ctx = {
         "title": f"{camp.name}: fusionctl campaign report", "camp": camp, "agg": agg, "refs": refs,
         "std_tables": std_tables, "groups": group_rows, "runs": runs,
-        "failed": [r for r in camp.runs if r.status not in ("ok", "reference")],
+        "failed": [r for r in camp.runs if r.status not in ("ok", "partial", "reference")],
         "n_reference": sum(r.status == "reference" for r in camp.runs),
-        "n_ok": sum(r.status == "ok" for r in camp.runs), "estimators": agg.estimators,
+        "n_ok": sum(r.status in ("ok", "partial") for r in camp.runs),
+        "n_partial": sum(r.status == "partial" for r in camp.runs),
+        "failed_stages": sorted(camp.failed_stages,
+                                key=lambda f: (f["run"] is None, f["run"] or "", f["stage"])),
+        "estimators": agg.estimators,
         "overview": next((f for f in figures if f.id == "overview"), None),
         "root": str(camp.root.resolve()), "fmt_stat_um": fmt_stat_um,
     }

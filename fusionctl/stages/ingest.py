@@ -14,10 +14,11 @@ robot columns at a time.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +29,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from fusionctl.config import config_hash
+from fusionctl.config import config_hash, key_line
 from fusionctl.errors import AlignmentError, ConfigError, DataError, unknown_choice
 from fusionctl.io import detect, schemas
 from fusionctl.io.atomic import atomic_dir, atomic_path
@@ -98,6 +99,8 @@ def plan_devices(info: RunInfo, formats: dict[str, str] | None = None) -> list[D
         if detected:
             fmt = detect.detect(dev.file)
         fdesc = detect.get(fmt, file=run_toml, key=f"devices.{name}.format")
+        if dev.options:   # before any file is read, naming run.toml rather than the raw file
+            detect.check_options(fmt, name, dev.options, file=run_toml, text=_toml_text(run_toml))
         if name not in fdesc.kinds:
             how = "looks like" if detected else "is declared as"
             raise DataError(f"{how} '{fmt}' ({fdesc.description}), which holds {' or '.join(fdesc.kinds)} "
@@ -224,8 +227,43 @@ def _kinematics(info: RunInfo):
     from fusionctl.core.kinematics import RobotKinematics
     from fusionctl.robots import load_calibration, load_robot, load_tool
 
-    cal = load_calibration(info.calibration, robot=info.robot) if info.calibration else None
-    return RobotKinematics(load_robot(info.robot), cal, load_tool(info.tool))
+    with run_toml_errors(info, "robot"):
+        spec = load_robot(info.robot)
+    with run_toml_errors(info, "tool"):
+        tool = load_tool(info.tool)
+    cal = None
+    if info.calibration is not None:
+        with run_toml_errors(info, "calibration"):
+            cal = load_calibration(info.calibration, robot=info.robot)
+    return RobotKinematics(spec, cal, tool)
+
+
+@contextlib.contextmanager
+def run_toml_errors(info: RunInfo, key: str) -> Iterator[None]:
+    """Re-raise a ConfigError about run.toml's value of ``key`` (an unknown robot or tool name,
+    a file that does not exist) naming run.toml, the line and the key. Errors inside a file
+    the value names (a bad robot model) keep naming that file."""
+    try:
+        yield
+    except ConfigError as exc:
+        value = info.raw.get(key)
+        names_value = isinstance(value, str) and exc.file in (str(Path(value)), str((info.root / value).resolve()))
+        if exc.file is None:
+            message = exc.message
+        elif names_value and not Path(exc.file).exists():
+            message = f"{exc.message}: '{value}'"          # e.g. "file not found: 'cal.toml'"
+        else:
+            raise
+        file = info.root / "run.toml"
+        raise ConfigError(message, file=file, key=key, line=key_line(_toml_text(file), "", key)) from None
+
+
+def _toml_text(path: Path) -> str:
+    """The text of a TOML file already parsed (for line numbers in errors); "" when unreadable."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return ""
 
 
 def _rel(rd: RunDir, path: Path) -> str:

@@ -29,6 +29,7 @@ from fusionctl.report.model import (
 )
 from fusionctl.rundir import RunDir, read_run_toml
 
+SCORED = ("ok", "partial")   # campaign run statuses whose metrics are in the campaign's tables
 CHAIN_FRAMES = ("universe", "link1", "link2", "link3", "link4", "link5", "link6", "flange", "tool")
 CHAIN_HZ = 25.0          # kinematic chain in the recording, frames per second
 # Components per update when the estimator does not declare them (metadata nis_dof or
@@ -444,7 +445,7 @@ class CampaignRun:
     path: str = ""
     feed_mm_s: float | None = None
     repetition: int | None = None
-    status: str = "ok"          # ok | failed | not evaluated
+    status: str = "ok"          # ok | partial (scored, a stage failed) | failed | not evaluated | reference
     error: str = ""
     metrics: dict[str, Any] | None = None
     report: Path | None = None  # the run's index.html when it exists
@@ -456,6 +457,13 @@ class CampaignData:
     name: str
     runs: list[CampaignRun] = field(default_factory=list)
     spec: dict[str, Any] = field(default_factory=dict)
+    # campaign-summary.json "failed": {"stage", "run" (None: a campaign stage), "error"} each
+    failed_stages: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def scored(self) -> list[CampaignRun]:
+        """The runs in the campaign's tables: evaluated, whether or not some stage of theirs failed."""
+        return [r for r in self.runs if r.status in SCORED and r.metrics is not None]
 
 
 def is_campaign(path: str | Path) -> bool:
@@ -506,13 +514,15 @@ def load_campaign(root: str | Path) -> CampaignData:
     entries, spec = _campaign_entries(root)
     if not entries:
         raise ReportError("no runs: neither campaign.json nor run folders with a run.toml", file=root)
-    summary = (_read_json(root / "campaign-summary.json") or {}).get("runs", {})
+    summary_doc = _read_json(root / "campaign-summary.json") or {}
+    summary = summary_doc.get("runs", {})
     if isinstance(summary, dict):  # the campaign runner names each run's folder ("dir")
         for name, s in summary.items():
             if isinstance(s, dict) and s.get("dir") and name not in dict(entries):
                 d = Path(s["dir"]) if Path(s["dir"]).is_absolute() else root / s["dir"]
                 entries.append((name, d if d.is_dir() else None))
-    camp = CampaignData(root=root, name=str(spec.get("name") or root.resolve().name), spec=spec)
+    camp = CampaignData(root=root, name=str(spec.get("name") or root.resolve().name), spec=spec,
+                        failed_stages=_failed_stages(summary_doc.get("failed")))
     for name, d in entries:
         run = CampaignRun(name=name, dir=d)
         s = summary.get(name) if isinstance(summary, dict) else None
@@ -520,6 +530,9 @@ def load_campaign(root: str | Path) -> CampaignData:
         if isinstance(s, dict) and s.get("status") == "failed":
             errors = [str(e) for e in (s.get("errors") or []) if e]
             run.status, run.error = "failed", str(s.get("error") or "; ".join(errors) or "failed (no message)")
+        elif isinstance(s, dict) and s.get("status") == "partial":
+            errors = [str(e) for e in (s.get("errors") or []) if e]
+            run.status, run.error = "partial", "; ".join(errors) or str(s.get("error") or "")
         if d is None:
             run.status = "failed"
             run.error = run.error or "run folder not found"
@@ -537,15 +550,26 @@ def load_campaign(root: str | Path) -> CampaignData:
                 except ReportError as exc:
                     run.metrics = None
                     run.status, run.error = "failed", run.error or str(exc)
-            elif run.status == "ok" and (reference or run.path == "calibration"):
+            elif run.status in SCORED and (reference or run.path == "calibration"):
                 run.status = "reference"   # fitted on (calibration, registration), not scored
-            elif run.status == "ok":
+            elif run.status in SCORED:
                 run.status = "not evaluated"
                 run.error = f"no evaluation/metrics.json (run `fusionctl evaluate {d}`)"
             if (d / "report" / "index.html").is_file():
                 run.report = d / "report" / "index.html"
         camp.runs.append(run)
     return camp
+
+
+def _failed_stages(doc: Any) -> list[dict[str, Any]]:
+    """campaign-summary.json's "failed" list, kept to well-formed entries (strings, run None for the campaign)."""
+    out = []
+    for f in doc if isinstance(doc, list) else []:
+        if isinstance(f, dict) and f.get("stage"):
+            run = f.get("run")
+            out.append({"stage": str(f["stage"]), "run": None if run is None else str(run),
+                        "error": str(f.get("error") or "failed (no message)")})
+    return out
 
 
 def _report_stale(d: Path) -> bool:
@@ -608,11 +632,10 @@ def report_campaign(root: str | Path, *, runs: str = "stale", jobs: int = 1,
         raise ValueError(f"runs must be stale, all or none, not {runs!r}")
     root = Path(root)
     camp = load_campaign(root)
-    todo = [r for r in camp.runs if r.status == "ok" and r.dir is not None and r.metrics is not None and
+    todo = [r for r in camp.scored if r.dir is not None and
             (runs == "all" or (runs == "stale" and _report_stale(r.dir)))]
     _render_runs(todo, jobs, progress)
-    agg = aggregate.aggregate([(r.path, r.feed_mm_s, r.repetition, r.name, r.metrics)
-                               for r in camp.runs if r.metrics is not None and r.status == "ok"])
+    agg = aggregate.aggregate([(r.path, r.feed_mm_s, r.repetition, r.name, r.metrics) for r in camp.scored])
     with palette_for(agg.estimators):
         figs = figures.campaign_figures(agg)
         html = render.render_campaign(camp, agg, figs)

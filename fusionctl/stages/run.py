@@ -19,12 +19,13 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from fusionctl.config import config_hash
+from fusionctl.config import config_hash, key_line
 from fusionctl.errors import ConfigError, DataError, EstimatorError, FusionError, nearest
 from fusionctl.estimators import AlignedRun, Estimate, Registry, RobotContext, config_to_dict, registry as _registry
 from fusionctl.io.parquet import read_table, write_table
 from fusionctl.robots import load_calibration, load_robot, load_tool
 from fusionctl.rundir import RunDir, RunInfo, read_run_toml
+from fusionctl.stages.ingest import run_toml_errors
 
 NO_CALIBRATION = "none"   # --calibration none: the nominal model even if run.toml names a file
 _LABEL = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -98,15 +99,26 @@ def robot_context(info: RunInfo, *, robot: str | Path | None = None,
 
     ``calibration`` overrides run.toml's file; ``"none"`` forces the nominal model.
     """
-    spec = load_robot(robot if robot is not None else info.robot)
-    tool = load_tool(info.tool)
+    if robot is not None:
+        spec = load_robot(robot)
+    else:
+        with run_toml_errors(info, "robot"):
+            spec = load_robot(info.robot)
+    with run_toml_errors(info, "tool"):
+        tool = load_tool(info.tool)
     if calibration is not None and str(calibration) == NO_CALIBRATION:
         cal_file = None
     elif calibration is not None:
         cal_file = Path(calibration)
     else:
         cal_file = info.calibration
-    cal = load_calibration(cal_file, robot=spec.name) if cal_file is not None else None
+    if cal_file is None:
+        cal = None
+    elif calibration is None:
+        with run_toml_errors(info, "calibration"):
+            cal = load_calibration(cal_file, robot=spec.name)
+    else:
+        cal = load_calibration(cal_file, robot=spec.name)
     return RobotContext.build(spec, tool, cal, calibration_file=cal_file)
 
 
@@ -251,13 +263,19 @@ class Outcome:
         return self.error is None
 
 
+FILE_SOURCE = "config file"     # how merge_values names a value of the --config file
+
+
 def merge_values(jobs: Sequence[tuple[str, str]], file_doc: Mapping[str, Any] | None,
-                 set_values: Mapping[str, Any] | None, reg: Registry) -> list[Job]:
+                 set_values: Mapping[str, Any] | None, reg: Registry, *,
+                 file: str | Path | None = None) -> list[Job]:
     """Config values per (name, label): defaults < file < --set.
 
     A top-level key (file or ``--set key=v``) applies to every selected estimator whose
     config has it; ``[label]`` / ``[name]`` tables and ``label.key=v`` apply to one. A key
-    no selected estimator knows is a ConfigError naming the nearest valid key.
+    no selected estimator knows is a ConfigError naming the nearest valid key. ``file`` is
+    the config file ``file_doc`` was read from: its errors name it, the key as written
+    there (``fk.rate_lowpass_hz`` for a key of table ``[fk]``) and the line.
     """
     labels = [label for _, label in jobs]
     names = [name for name, _ in jobs]
@@ -269,6 +287,21 @@ def merge_values(jobs: Sequence[tuple[str, str]], file_doc: Mapping[str, Any] | 
         except EstimatorError:
             fields[name] = None      # broken: its job fails later, with the import error
     per_job: list[dict[str, Any]] = [{} for _ in jobs]
+    # where each job's value came from: key -> (source, the table or --set prefix it was given in)
+    origin: list[dict[str, tuple[str, str]]] = [{} for _ in jobs]
+    file_text: list[str] = []
+
+    def located(message: str, source: str, table: str, key: str) -> ConfigError:
+        """The error naming the key as the user wrote it, and for the config file the file and line."""
+        full = f"{table}.{key}" if table else key
+        if source != FILE_SOURCE or file is None:
+            return ConfigError(message, key=full)
+        if not file_text:
+            try:
+                file_text.append(Path(file).read_text(encoding="utf-8"))
+            except (OSError, UnicodeDecodeError):
+                file_text.append("")
+        return ConfigError(message, file=file, key=full, line=key_line(file_text[0], table, key))
 
     def apply(key: str, value: Any, source: str) -> None:
         if isinstance(value, dict):
@@ -276,10 +309,11 @@ def merge_values(jobs: Sequence[tuple[str, str]], file_doc: Mapping[str, Any] | 
             if not targets:
                 hint = nearest(key, labels + names)
                 tip = f" Did you mean '{hint}'?" if hint else ""
-                raise ConfigError(f"table for estimator '{key}' in {source}, which is not selected "
-                                  f"(selected: {', '.join(labels)}).{tip}", key=key)
+                raise located(f"table for estimator '{key}' in {source}, which is not selected "
+                              f"(selected: {', '.join(labels)}).{tip}", source, "", key)
             for i in targets:
                 per_job[i].update(value)
+                origin[i].update({k: (source, key) for k in value})
             return
         if "." in key:
             head, sub = key.split(".", 1)
@@ -292,19 +326,25 @@ def merge_values(jobs: Sequence[tuple[str, str]], file_doc: Mapping[str, Any] | 
             valid = sorted(set().union(*(fields[n] for n in names)))
             hint = nearest(key, valid)
             tip = f" Did you mean '{hint}'?" if hint else ""
-            raise ConfigError(f"unknown key in {source}; no selected estimator has it "
-                              f"(valid keys: {', '.join(valid) or 'none'}).{tip}", key=key)
+            raise located(f"unknown key in {source}; no selected estimator has it "
+                          f"(valid keys: {', '.join(valid) or 'none'}).{tip}", source, "", key)
         for i in known:
             per_job[i][key] = value
+            origin[i][key] = (source, "")
 
     for key, value in (file_doc or {}).items():
-        apply(key, value, "config file")
+        apply(key, value, FILE_SOURCE)
     for key, value in (set_values or {}).items():
         apply(key, value, "--set")
     out = [Job(name=n, label=lab, values=v) for (n, lab), v in zip(jobs, per_job)]
-    for job in out:   # type and name checks now, before any run starts
+    for i, job in enumerate(out):   # type and name checks now, before any run starts
         if fields[job.name] is not None:
-            reg.config(job.name, job.values)
+            try:
+                reg.config(job.name, job.values)
+            except ConfigError as exc:
+                if exc.key is None or exc.key not in origin[i]:
+                    raise
+                raise located(exc.message, *origin[i][exc.key], exc.key) from None
     return out
 
 

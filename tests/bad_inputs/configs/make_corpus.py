@@ -109,6 +109,8 @@ def main() -> None:
     write("run_unknown_format.toml", sub(RUN, 'format = "rtde"', 'format = "rtde-csv"'))
     write("run_options_not_a_table.toml", RUN + 'options = "fast"\n')
     write("run_options_unknown_key.toml", RUN + "[devices.robot.options]\ngap = 2.0\n")
+    write("run_unknown_tool.toml", sub(RUN, 'tool = "sensing-unit"', 'tool = "sensing-unti"'))
+    write("run_calibration_missing.toml", sub(RUN, "tool = ", 'calibration = "cal.toml"\ntool = '))
     write("run_timing_not_a_table.toml", sub(RUN, "tool = ", 'timing = "auto"\ntool = '))
     write("run_seed_not_an_integer.toml", sub(RUN, "tool = ", 'seed = "1234"\ntool = '))
     write("run_syntax_error.toml", sub(RUN, 'format = "rtde"', 'format = "rtde'))
@@ -145,6 +147,8 @@ def main() -> None:
     write("estimator_wrong_type.toml", '[fk]\nrate_lowpass_hz = "20 Hz"\n')
     write("estimator_unknown_choice.toml", '[fk]\ndeflection_model = "elastic-ish"\n')
     write("estimator_table_of_unknown_estimator.toml", "[ekff]\njerk_psd = 1.0\n")
+    write("estimator_unknown_key_in_table.toml", "# the fk job only\n[fk]\nrate_lowpass_hz = 20.0\n"
+                                                 "rate_lowpas_hz = 5.0\n")
 
     # --- simulate specs (`fusionctl simulate FILE --out DIR`) ---------------------------------------
     write("simulate_calibration_poses_zero.toml", PIPE + "\n[simulate.path]\ncalibration_poses = 0\n")
