@@ -49,6 +49,12 @@ class RunInfo:
     def name(self) -> str:
         return self.root.name
 
+    def model_ref(self, value: str) -> str | Path:
+        """What to load for run.toml's ``robot``/``tool`` value: a file named relative to the
+        run folder when there is one, else the value (a shipped model's name, or a path as given)."""
+        local = self.root / value
+        return local if local.is_file() else value
+
 
 class RunDir:
     """Paths of one run directory."""

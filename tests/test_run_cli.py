@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import hashlib
+import re
 import sys
 import textwrap
+from pathlib import Path
 from importlib.metadata import EntryPoint
 
 import numpy as np
@@ -270,3 +272,22 @@ def test_run_batch_reports_every_outcome(run_a, fake_plugins):
     assert [o.ok for o in out] == [True, False] and seen == out
     assert out[0].path == run_a / "estimates" / "rpd-b.parquet" and out[0].seconds > 0
     assert isinstance(out[1].error, EstimatorError)
+
+
+def test_robot_and_tool_files_in_run_toml_are_found_from_the_run_folder(tmp_path, monkeypatch):
+    """run.toml's robot/tool may name files next to it; every stage resolves them there,
+    whatever the working directory (a name that is no file stays a shipped model's name)."""
+    import shutil
+    from fusionctl.robots import load_robot
+
+    root = tmp_path / "run"
+    make_run(root, duration_s=0.4)
+    robots = Path(load_robot.__code__.co_filename).parent
+    shutil.copy2(robots / "ur10e.toml", root / "lab-arm.toml")
+    doc = (root / "run.toml").read_text()
+    (root / "run.toml").write_text(re.sub(r'(?m)^robot = ".*"$', 'robot = "lab-arm.toml"', doc))
+    monkeypatch.chdir(tmp_path.parent)
+    res = _invoke("run", root, "-e", "fk")
+    assert res.exit_code == 0, res.output
+    meta = read_table(root / "estimates" / "fk.parquet")[1]
+    assert meta["estimator"]["info"]["model"].startswith("ur10e")

@@ -177,11 +177,8 @@ def load_inputs(run_dir: str | Path, *, calibration: str | Path | None = None) -
         raise EvaluationError("has no t_ns column", file=robot_file if "t_ns" not in robot.columns else tracker_file)
     xyz = _numpy(tracker, ("x", "y", "z"), tracker_file)
     ids = tracker["point_id"].to_numpy() if "point_id" in tracker.columns else None
-    spec_arg: str | Path = info.robot
-    if (rd.root / info.robot).is_file():
-        spec_arg = rd.root / info.robot
-    spec = load_robot(spec_arg)
-    tool = load_tool(info.tool)
+    spec = load_robot(info.model_ref(info.robot))
+    tool = load_tool(info.model_ref(info.tool))
     cal_file = Path(calibration) if calibration is not None and str(calibration) != "none" else (
         None if calibration is not None else info.calibration)
     cal = load_calibration_for(cal_file, spec) if cal_file is not None else None

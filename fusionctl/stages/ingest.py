@@ -228,9 +228,9 @@ def _kinematics(info: RunInfo):
     from fusionctl.robots import load_calibration, load_robot, load_tool
 
     with run_toml_errors(info, "robot"):
-        spec = load_robot(info.robot)
+        spec = load_robot(info.model_ref(info.robot))
     with run_toml_errors(info, "tool"):
-        tool = load_tool(info.tool)
+        tool = load_tool(info.model_ref(info.tool))
     cal = None
     if info.calibration is not None:
         with run_toml_errors(info, "calibration"):

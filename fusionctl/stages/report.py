@@ -66,12 +66,9 @@ def _kinematics(info, root: Path):
     from fusionctl.core.kinematics import RobotKinematics
     from fusionctl.robots import load_calibration, load_robot, load_tool
 
-    robot_arg = info.robot
-    if (root / robot_arg).is_file():
-        robot_arg = root / robot_arg
-    robot = load_robot(robot_arg)
+    robot = load_robot(info.model_ref(info.robot))
     cal = load_calibration(info.calibration, robot=robot.name) if info.calibration else None
-    tool = load_tool(info.tool)
+    tool = load_tool(info.model_ref(info.tool))
     return RobotKinematics(robot, cal, tool)
 
 

@@ -103,9 +103,9 @@ def robot_context(info: RunInfo, *, robot: str | Path | None = None,
         spec = load_robot(robot)
     else:
         with run_toml_errors(info, "robot"):
-            spec = load_robot(info.robot)
+            spec = load_robot(info.model_ref(info.robot))
     with run_toml_errors(info, "tool"):
-        tool = load_tool(info.tool)
+        tool = load_tool(info.model_ref(info.tool))
     if calibration is not None and str(calibration) == NO_CALIBRATION:
         cal_file = None
     elif calibration is not None:
