@@ -136,7 +136,11 @@ def simulate_joints(true_kin: RobotKinematics, t_ctrl: np.ndarray, q_cmd: np.nda
         v = v + h * a
         q = q + h * v
     tau_joint = K * (qm - ql) + D * (vm - vl)
-    return JointStates(t=t, q_motor=qm, qd_motor=vm, q_link=ql, qd_link=vl, qdd_link=al, tau_joint=tau_joint,
+    # v_k of symplectic Euler belongs half a step before q_k; the central difference
+    # (q_{k+1} - q_{k-1}) / 2h = v_k + h a_k / 2 is the velocity at q_k (the optical sensors
+    # integrate it: without this they lagged the true motion by h/2 = 0.125 ms)
+    return JointStates(t=t, q_motor=qm, qd_motor=vm, q_link=ql, qd_link=vl + 0.5 * h * al, qdd_link=al,
+                       tau_joint=tau_joint,
                        substeps=n_sub, stiffness=K, damping=D)
 
 
