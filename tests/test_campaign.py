@@ -92,6 +92,64 @@ def test_changing_one_estimator_recomputes_only_what_depends_on_it(tmp_path, log
     assert "triangle_f150_r01/evaluation/metrics.json" in changed
 
 
+def test_edited_code_recomputes_edited_plugin_recomputes_its_estimates(tmp_path, log, monkeypatch):
+    """The keys carry fusionctl's source digest and each plugin module's SHA-256: a changed
+    checkout recomputes everything, a changed estimator module only what depends on it."""
+    from fusionctl.campaign import cache, plugins
+
+    campaign(tmp_path)
+    n = len(h.read_log(log))
+    real = plugins.plugin_identity
+
+    def edited(name):
+        ident = dict(real(name))
+        if name == "ekf":
+            ident["source_sha256"] = "0" * 64          # as if fusionctl_estimators/ekf.py was edited
+        return ident
+
+    monkeypatch.setattr("fusionctl.campaign.runner.plugin_identity", edited)
+    s = campaign(tmp_path)
+    new_calls = h.read_log(log)[n:]
+    assert {c.split()[0] for c in new_calls} == {"estimate", "evaluate", "report", "campaign-report"}
+    assert all("/ekf-" in c for c in new_calls if c.startswith("estimate"))
+    assert statuses(s, "triangle_f150_r01")["estimate-rpd"] == "skipped"
+    monkeypatch.setattr(cache, "code_version", lambda: "0.1.0+edited")
+    s = campaign(tmp_path)
+    assert s.computed_stages == total_stages(2) and s.skipped_stages == 0
+
+
+def test_source_digest_follows_every_stage_file_but_not_the_cli(tmp_path):
+    from fusionctl.campaign.cache import source_digest
+
+    pkg = tmp_path / "pkg"
+    (pkg / "core").mkdir(parents=True)
+    (pkg / "cli").mkdir()
+    (pkg / "core" / "maths.py").write_text("X = 1\n")
+    (pkg / "cli" / "main.py").write_text("print()\n")
+    (tmp_path / "templates").mkdir()
+    (tmp_path / "templates" / "run.html.j2").write_text("{{ x }}\n")
+    (pkg / "templates").symlink_to(tmp_path / "templates")      # linked in, as schemas/ and reports/
+    first = source_digest(pkg)
+    (pkg / "cli" / "main.py").write_text("print('changed')\n")
+    assert source_digest(pkg) == first
+    (tmp_path / "templates" / "run.html.j2").write_text("{{ y }}\n")
+    second = source_digest(pkg)
+    assert second != first
+    (pkg / "core" / "maths.py").write_text("X = 2\n")
+    assert source_digest(pkg) not in (first, second)
+
+
+def test_plugin_identity_hashes_the_entry_point_module():
+    import hashlib
+
+    import fusionctl_estimators.fk as fk_module
+    from fusionctl.campaign.plugins import plugin_identity
+
+    ident = plugin_identity("fk")
+    assert ident["entry_point"] == "fusionctl_estimators.fk:FKEstimator"
+    assert ident["source_sha256"] == hashlib.sha256(Path(fk_module.__file__).read_bytes()).hexdigest()
+
+
 def test_force_recomputes_every_stage_but_the_simulation(tmp_path, log):
     campaign(tmp_path)
     before = h.snapshot(tmp_path / "root")

@@ -17,6 +17,8 @@ from click.testing import CliRunner
 import fusionctl.estimators as est
 from fusionctl.cli import cli
 from fusionctl.io.parquet import read_table
+from fusionctl_estimators.complementary import ComplementaryEstimator
+from fusionctl_estimators.fk import FKEstimator
 
 EXAMPLE = Path(__file__).parents[1] / "examples" / "fusionctl-example-estimator"
 
@@ -30,8 +32,8 @@ def test_plugins_lists_builtins_with_package_version_and_config():
     assert res.exit_code == 0
     lines = res.stdout.splitlines()
     assert "rpd 1.0  (fusionctl)  requires: robot" in lines
-    assert "fk 1.1  (fusionctl)  requires: robot" in lines
-    assert any(line.startswith("complementary 1.0  (fusionctl)") for line in lines)
+    assert f"fk {FKEstimator.version}  (fusionctl)  requires: robot" in lines
+    assert any(line.startswith(f"complementary {ComplementaryEstimator.version}  (fusionctl)") for line in lines)
     assert ("    crossover_hz_optical: float = 1.0 [Hz]  position crossover: FK below, integrated "
             "fused velocity above") in lines
 
@@ -41,7 +43,7 @@ def test_plugins_json_describes_every_field():
     assert res.exit_code == 0
     entries = {e["name"]: e for e in json.loads(res.stdout)}
     comp = entries["complementary"]
-    assert comp["status"] == "ok" and comp["package"] == "fusionctl" and comp["version"] == "1.0"
+    assert comp["status"] == "ok" and comp["package"] == "fusionctl" and comp["version"] == ComplementaryEstimator.version
     assert comp["entry_point"] == "fusionctl_estimators.complementary:ComplementaryEstimator"
     fields = {f["name"]: f for f in comp["config"]}
     assert fields["crossover_hz_imu"] == {"name": "crossover_hz_imu", "type": "float", "default": 10.0,

@@ -3,7 +3,7 @@
 Every finished stage leaves ``<dir>/.fusionctl/<stage>.json``, written atomically
 AFTER its outputs, holding
 
-    key       SHA-256 of {stage, fusionctl version, config hash, input hashes}
+    key       SHA-256 of {stage, fusionctl version and source digest, config hash, input hashes}
     inputs    the input hashes (upstream stages' keys, or raw files' SHA-256)
     outputs   {relative path: [size, mtime_ns]} of every file the stage wrote
 
@@ -16,6 +16,7 @@ files are hashed once and then recognised by (size, mtime_ns) in ``digests.json`
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -37,6 +38,37 @@ def state_dir(base: str | Path) -> Path:
 def manifest_path(base: str | Path, stage: str) -> Path:
     """``<base>/.fusionctl/<stage>.json`` (``stage`` is a file-safe id such as ``estimate-ekf``)."""
     return state_dir(base) / f"{stage}.json"
+
+
+_CODE_SUFFIXES = (".py", ".toml", ".j2", ".css", ".js", ".json")
+_NOT_STAGE_CODE = ("cli", "bench", "pipelines", "__pycache__")
+
+
+def source_digest(package_dir: str | Path) -> str:
+    """SHA-256 over the files of a package that stages run (code, models, schemas, templates).
+
+    Walks ``package_dir`` following symbolic links (schemas/ and reports/ are linked in),
+    leaving out the command line, the benchmarks and the shipped pipelines, which produce no
+    stage output of their own.
+    """
+    base = Path(package_dir)
+    h = hashlib.sha256()
+    for dirpath, dirnames, filenames in os.walk(base, followlinks=True):
+        dirnames[:] = sorted(d for d in dirnames if d not in _NOT_STAGE_CODE)
+        for name in sorted(filenames):
+            if name.endswith(_CODE_SUFFIXES):
+                path = Path(dirpath) / name
+                h.update(path.relative_to(base).as_posix().encode() + b"\0")
+                h.update(hashlib.sha256(path.read_bytes()).digest())
+    return h.hexdigest()
+
+
+@functools.cache
+def code_version() -> str:
+    """fusionctl's version plus a digest of its source: an edited checkout recomputes, as an upgrade does."""
+    import fusionctl
+
+    return f"{fusionctl.__version__}+{source_digest(Path(fusionctl.__file__).parent)[:16]}"
 
 
 def stage_key(stage: str, version: str, config_hash: str, inputs: Mapping[str, str]) -> str:

@@ -1,14 +1,17 @@
 """Estimator plugin look-ups the campaign needs before running anything (cheap, no stage imports).
 
 Names come from the ``fusionctl.estimators`` entry-point group; a plugin's identity
-for caching is its entry point and distribution version, so upgrading a plugin
-package recomputes its estimates.
+for caching is its entry point, distribution version and module source, so upgrading
+or editing a plugin recomputes its estimates.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import importlib.util
 from importlib.metadata import EntryPoint, entry_points
+from pathlib import Path
 
 GROUP = "fusionctl.estimators"
 
@@ -23,16 +26,33 @@ def plugin_names() -> list[str]:
     return sorted(_entry_points())
 
 
+def _module_sha256(module: str) -> str:
+    """SHA-256 of the source file of ``module`` ("" when it has none), found without importing it."""
+    try:
+        spec = importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        return ""
+    origin = getattr(spec, "origin", None)
+    if not origin or not origin.endswith(".py"):
+        return ""
+    try:
+        return hashlib.sha256(Path(origin).read_bytes()).hexdigest()
+    except OSError:
+        return ""
+
+
 @functools.cache
 def plugin_identity(name: str) -> dict[str, str]:
-    """What identifies the code of plugin ``name``: its entry point and distribution version."""
+    """What identifies the code of plugin ``name``: its entry point, distribution version and
+    the SHA-256 of the entry point's module source (an edited estimator recomputes)."""
     ep = _entry_points().get(name)
     if ep is None:
         return {"name": name, "entry_point": "", "version": ""}
     dist = ep.dist
     return {"name": name, "entry_point": ep.value,
             "package": dist.name if dist is not None else "",
-            "version": dist.version if dist is not None else ""}
+            "version": dist.version if dist is not None else "",
+            "source_sha256": _module_sha256(ep.module)}
 
 
 def plugin_config_class(name: str) -> type | None:

@@ -192,7 +192,7 @@ def run_campaign(pipeline: str | Path | Pipeline, root: str | Path, *, jobs: int
 
             if progress is not None:
                 progress.start(pipe.name, plan)
-            states = run_graph(plan, exe, version=__version__, force=force, on_change=on_change,
+            states = run_graph(plan, exe, version=cache.code_version(), force=force, on_change=on_change,
                                on_idle=getattr(progress, "tick", None))
             summary = _summary(pipe, root, plan, states, runs, t0, exe.name)
             write_summary(root, summary)
