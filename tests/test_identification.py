@@ -1,4 +1,6 @@
-"""Kinematic calibration: recovering known DH deltas and compliance from synthetic static poses."""
+"""Kinematic calibration: recovering known DH deltas and compliance from synthetic poses and motion."""
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -173,3 +175,47 @@ def test_calibrate_command_writes_a_file_the_estimators_use(tmp_path):
     res = CliRunner().invoke(cli, ["calibrate", str(cal_run), "--out", str(tmp_path / "x.toml"),
                                    "--validate", str(cal_run)])
     assert res.exit_code == 2
+
+
+def test_moving_samples_identify_joint_1_and_the_tracker_time_shift(world):
+    """At standstill joint 1 carries no load; moving, it carries M q̈ + C q̇. Synthetic samples of a
+    smooth joint motion, observed through the dynamic deflection (core/elastic) and with the
+    tracker's clock 0.3 ms off, give back joint 1's compliance and that time shift."""
+    robot, tool, true, T, smr, _, rng = world
+    compliance = (4e-5,) + COMPLIANCE[1:]
+    cal_true = replace(true, joint_compliance=compliance)
+    kin = RobotKinematics(robot, cal_true, tool)
+    t = np.arange(0.0, 8.0, 0.002)
+    w = np.array([0.9, 0.7, 1.1, 1.3, 1.7, 2.3])            # rad/s, one sinusoid per joint
+    amp = np.array([0.6, 0.3, 0.4, 0.5, 0.5, 0.6])
+    Q = Q0 + amp * np.sin(w * t[:, None])
+    QD = amp * w * np.cos(w * t[:, None])
+    QDD = -amp * w**2 * np.sin(w * t[:, None])
+    shift = 3e-4                                              # s: encoders seen at the tracker sample
+
+    def observe(idx, noise):
+        q = Q0 + amp * np.sin(w * (t[idx, None] + shift))
+        qd = amp * w * np.cos(w * (t[idx, None] + shift))
+        qdd = -amp * w**2 * np.sin(w * (t[idx, None] + shift))
+        ql = deflected_angles(kin, q, np.asarray(compliance), qd, qdd, iterations=5)
+        P = kin.poses(ql, "tool")
+        s = P[:, :3, 3] + P[:, :3, :3] @ smr
+        return s @ T[:3, :3].T + T[:3, 3] + rng.normal(0, noise, s.shape)
+
+    moving = np.arange(0, len(t), 10)                         # 50 Hz of the 500 Hz record
+    Qs = Q0 + rng.uniform(-0.7, 0.7, (30, 6))                # and 30 standstills
+    kin_s = RobotKinematics(robot, cal_true, tool)
+    ql_s = deflected_angles(kin_s, Qs, np.asarray(compliance), iterations=5)
+    Ps = kin_s.poses(ql_s, "tool")
+    ys = (Ps[:, :3, 3] + Ps[:, :3, :3] @ smr) @ T[:3, :3].T + T[:3, 3]
+    q = np.vstack([Qs, Q[moving]])
+    y = np.vstack([ys, observe(moving, 5e-6)])
+    qd = np.vstack([np.zeros_like(Qs), QD[moving]])
+    qdd = np.vstack([np.zeros_like(Qs), QDD[moving]])
+    static = identify(robot, tool, Qs, ys)
+    assert "compliance[1]" in static.selection.dropped          # gravity alone cannot show it
+    res = identify(robot, tool, q, y, qd=qd, qdd=qdd)
+    assert res.calibration.joint_compliance[0] == pytest.approx(4e-5, rel=0.05)
+    assert res.values["time_shift"] == pytest.approx(shift, abs=2e-5)
+    assert res.calibration.joint_compliance[5] == 0.0            # the wrist roll's load is too small to tell
+    assert "compliance[6]" in res.selection.dropped

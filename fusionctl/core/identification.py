@@ -52,13 +52,18 @@ REGISTRATION_NAMES = ("t_x", "t_y", "t_z", "omega_x", "omega_y", "omega_z")
 SMR_NAMES = ("smr_x", "smr_y", "smr_z")
 
 
-def parameter_names(with_compliance: bool = True) -> tuple[str, ...]:
+TIME_SHIFT = "time_shift"
+
+
+def parameter_names(with_compliance: bool = True, with_time_shift: bool = False) -> tuple[str, ...]:
     """All parameters in priority order; joints are numbered 1..6 as in the DH table."""
     names = list(REGISTRATION_NAMES) + list(SMR_NAMES)
     for kind in DH_KINDS:
         names += [f"delta_{kind}[{j + 1}]" for j in range(N_JOINTS)]
     if with_compliance:
         names += [f"compliance[{j + 1}]" for j in range(N_JOINTS)]
+    if with_time_shift:
+        names.append(TIME_SHIFT)
     return tuple(names)
 
 
@@ -124,22 +129,37 @@ class IdentificationResult:
 
 
 class CalibrationModel:
-    """The observation model above for fixed data, as a function of the full parameter vector."""
+    """The observation model above for fixed data, as a function of the full parameter vector.
+
+    ``qd``/``qdd`` (N, 6; rad/s, rad/s²): joint rates of moving samples (zero at standstills).
+    With them the joint load is the rigid-body inverse dynamics M q̈ + C q̇ + g instead of
+    g alone, and ``with_time_shift`` adds ``time_shift`` (s): the encoder angles seen at
+    the tracker sample are q + time_shift q̇ (what the clock alignment left between the two).
+    """
 
     def __init__(self, robot: RobotSpec, tool: Tool, q: np.ndarray, *, with_compliance: bool = True,
-                 gravity: np.ndarray | None = None) -> None:
+                 gravity: np.ndarray | None = None, qd: np.ndarray | None = None, qdd: np.ndarray | None = None,
+                 with_time_shift: bool = False) -> None:
         self.robot, self.tool = robot, tool
         self.q = np.atleast_2d(np.asarray(q, float))
-        self.names = parameter_names(with_compliance)
+        self.qd = np.zeros_like(self.q) if qd is None else np.asarray(qd, float)
+        self.qdd = np.zeros_like(self.q) if qdd is None else np.asarray(qdd, float)
+        self.moving = qd is not None
+        self.names = parameter_names(with_compliance, with_time_shift)
         self.index = {n: i for i, n in enumerate(self.names)}
         self.with_compliance = with_compliance
         a, d, alpha, th = robot.dh.as_arrays()
         self.nominal = (a, d, alpha, th)
         if gravity is None and with_compliance:
-            kin = RobotKinematics(robot, None, tool)
-            gravity = np.array([kin.gravity_torque(qk) for qk in self.q])
+            gravity = self.load_torque(RobotKinematics(robot, None, tool), self.q)
         self.g = gravity if gravity is not None else np.zeros_like(self.q)
         self.R0 = np.eye(3)
+
+    def load_torque(self, kin: RobotKinematics, q_link: np.ndarray) -> np.ndarray:
+        """The torque the joint springs carry at ``q_link`` (N, 6; N m)."""
+        if not self.moving:
+            return np.array([kin.gravity_torque(qk) for qk in q_link])
+        return np.array([kin.inverse_dynamics(q_link[k], self.qd[k], self.qdd[k]) for k in range(len(q_link))])
 
     def unpack(self, x: np.ndarray):
         t = x[0:3]
@@ -150,11 +170,14 @@ class CalibrationModel:
         c = x[o + 4 * N_JOINTS: o + 5 * N_JOINTS] if self.with_compliance else np.zeros(N_JOINTS)
         return t, R, s, dtheta, da, dalpha, dd, c
 
+    def time_shift(self, x: np.ndarray) -> float:
+        return float(x[self.index[TIME_SHIFT]]) if TIME_SHIFT in self.index else 0.0
+
     def predict(self, x: np.ndarray) -> np.ndarray:
         """SMR points in the tracker frame (N, 3) for parameters x."""
         t, R, s, dtheta, da, dalpha, dd, c = self.unpack(x)
         a, d, alpha, th = self.nominal
-        q_link = self.q - c * self.g
+        q_link = self.q + self.time_shift(x) * self.qd - c * self.g
         p_flange = self.tool.T_flange_tool[:3, :3] @ s + self.tool.T_flange_tool[:3, 3]
         p = chain_points(a + da, d + dd, alpha + dalpha, th + dtheta, q_link, p_flange)
         return p @ R.T + t
@@ -164,7 +187,8 @@ class CalibrationModel:
         cols = range(len(x)) if columns is None else columns
         J = np.empty((3 * len(self.q), len(cols)))
         for k, i in enumerate(cols):
-            step = h * (1e-3 if self.names[i].startswith("compliance") else 1.0)
+            step = h * (1e-3 if self.names[i].startswith("compliance") else 1e-2 if self.names[i] == TIME_SHIFT
+                        else 1.0)
             xp, xm = x.copy(), x.copy()
             xp[i] += step
             xm[i] -= step
@@ -214,19 +238,70 @@ def select_parameters(J: np.ndarray, names: Sequence[str], *, tolerance: float =
                      singular_values=tuple(float(v) for v in sv), condition=float(sv[0] / sv[-1]))
 
 
+MAX_COMPLIANCE = 1e-3   # rad/N m: a joint softer than 1000 N m/rad would not hold a payload
+
+
+def _solve(model: CalibrationModel, x0: np.ndarray, idx: list[int], y: np.ndarray, sw: np.ndarray,
+           robot: RobotSpec, tool: Tool, fit_compliance: bool) -> tuple[np.ndarray, dict[str, float], float]:
+    """Levenberg-Marquardt on the kept parameters ``idx``: (values, std per name, residual variance)."""
+    w3 = np.repeat(sw.ravel(), 3)[:, None]
+
+    def residuals(z):
+        x = x0.copy()
+        x[idx] = z
+        return ((model.predict(x) - y) * sw).ravel()
+
+    def jac(z):
+        x = x0.copy()
+        x[idx] = z
+        return model.jacobian(x, idx) * w3
+
+    z = x0[idx].copy()
+    for _ in range(2):  # second pass: the load torque at the deflected angles, as the fk estimator uses
+        sol = least_squares(residuals, z, jac=jac, method="lm", x_scale="jac", xtol=1e-14, ftol=1e-14,
+                            gtol=1e-14, max_nfev=200 * (len(idx) + 1))
+        z = sol.x
+        if not fit_compliance:
+            break
+        x = x0.copy()
+        x[idx] = z
+        c = model.unpack(x)[7]
+        cal_kin = RobotKinematics(robot, model.to_calibration(x, fit_compliance=False), tool)
+        q_link = model.q + model.time_shift(x) * model.qd - c * model.g
+        model.g = model.load_torque(cal_kin, q_link)
+    Jk = jac(z)
+    rw = residuals(z)
+    sigma2 = float(rw @ rw / max(len(rw) - len(idx), 1))
+    names = [model.names[i] for i in idx]
+    try:
+        cov = sigma2 * np.linalg.inv(Jk.T @ Jk)
+        std = {nm: float(np.sqrt(max(cov[k, k], 0.0))) for k, nm in enumerate(names)}
+    except np.linalg.LinAlgError:
+        std = {}
+    return z, std, sigma2
+
+
 def identify(robot: RobotSpec, tool: Tool, q: np.ndarray, y_tracker: np.ndarray, *,
              weights: np.ndarray | None = None, fit_compliance: bool = True,
              tolerance: float = 1e-3, smr_prior: np.ndarray | None = None,
+             qd: np.ndarray | None = None, qdd: np.ndarray | None = None,
              source: str = "fusionctl calibrate") -> IdentificationResult:
     """Identify DH deltas (+ compliance, registration, SMR offset) from encoder angles and SMR points.
 
     q (N, 6) encoder angles (rad), y_tracker (N, 3) SMR points in the tracker frame (m),
-    ``weights`` (N,) relative weights (1 for an averaged static point). Raises
-    EvaluationError when the points are too few or cannot fix the registration.
+    ``weights`` (N,) relative weights (1 for an averaged static point). ``qd``/``qdd``
+    (N, 6): joint rates and accelerations of moving samples (zero rows at standstills):
+    the compliance then sees the inertial load too (joint 1 carries no gravity, only that),
+    and a tracker time shift is fitted. Raises EvaluationError when the points are too few
+    or cannot fix the registration.
     """
     q = np.atleast_2d(np.asarray(q, float))
     y = np.asarray(y_tracker, float).reshape(-1, 3)
     ok = np.all(np.isfinite(q), 1) & np.all(np.isfinite(y), 1)
+    if qd is not None:
+        qd, qdd = np.asarray(qd, float), np.asarray(qdd, float)
+        ok &= np.all(np.isfinite(qd), 1) & np.all(np.isfinite(qdd), 1)
+        qd, qdd = qd[ok], qdd[ok]
     q, y = q[ok], y[ok]
     w = np.ones(len(q)) if weights is None else np.asarray(weights, float)[ok]
     n = len(q)
@@ -238,7 +313,9 @@ def identify(robot: RobotSpec, tool: Tool, q: np.ndarray, y_tracker: np.ndarray,
     kin = RobotKinematics(robot, None, tool)
     T = kin.poses(q, "tool")
     reg = fit_registration(T[:, :3, 3], T[:, :3, :3], y, smr_prior=s0)
-    model = CalibrationModel(robot, tool, q, with_compliance=fit_compliance)
+    moving = qd is not None and bool(np.any(qd != 0.0))
+    model = CalibrationModel(robot, tool, q, with_compliance=fit_compliance, qd=qd if moving else None,
+                             qdd=qdd if moving else None, with_time_shift=moving)
     model.R0 = reg.T_tracker_base[:3, :3]
     x0 = np.zeros(len(model.names))
     x0[0:3] = reg.T_tracker_base[:3, 3]
@@ -250,48 +327,28 @@ def identify(robot: RobotSpec, tool: Tool, q: np.ndarray, y_tracker: np.ndarray,
     if any(nm not in selection.kept for nm in REGISTRATION_NAMES):
         raise EvaluationError("degenerate calibration data: the poses do not fix the tracker registration "
                               f"({', '.join(nm for nm in REGISTRATION_NAMES if nm not in selection.kept)} unobservable)")
-    idx = [model.index[nm] for nm in selection.kept]
-    if len(idx) * 1 > 3 * n:
-        raise EvaluationError(f"too few tracker points to calibrate ({n} points for {len(idx)} parameters)")
-
-    def residuals(z):
-        x = x0.copy()
-        x[idx] = z
-        return ((model.predict(x) - y) * sw).ravel()
-
-    def jac(z):
-        x = x0.copy()
-        x[idx] = z
-        return model.jacobian(x, idx) * np.repeat(sw.ravel(), 3)[:, None]
-
-    z = x0[idx].copy()
-    for _ in range(2):  # second pass: gravity at the deflected angles, as the fk estimator uses
-        sol = least_squares(residuals, z, jac=jac, method="lm", x_scale="jac", xtol=1e-14, ftol=1e-14,
-                            gtol=1e-14, max_nfev=200 * (len(idx) + 1))
-        z = sol.x
-        if not fit_compliance:
+    if len(selection.kept) > 3 * n:
+        raise EvaluationError(f"too few tracker points to calibrate ({n} points for {len(selection.kept)} parameters)")
+    g0 = model.g.copy()
+    while True:
+        z, std, sigma2 = _solve(model, x0, [model.index[nm] for nm in selection.kept], y, sw, robot, tool,
+                                fit_compliance)
+        # A compliance the data leave looser than any joint's (the wrist roll's tiny inertial
+        # load, a joint whose gravity torque hardly changes) is not identified: drop, refit.
+        loose = [nm for nm in selection.kept if nm.startswith("compliance") and std.get(nm, np.inf) > MAX_COMPLIANCE]
+        if not loose:
             break
-        x = x0.copy()
-        x[idx] = z
-        c = model.unpack(x)[7]
-        cal_kin = RobotKinematics(robot, model.to_calibration(x, fit_compliance=False), tool)
-        q_link = q - c * model.g
-        model.g = np.array([cal_kin.gravity_torque(qk) for qk in q_link])
-
+        for nm in loose:
+            selection.dropped[nm] = (f"not determined by these data (std {std.get(nm, np.inf):.2g} rad/N m, more "
+                                     f"than any joint's compliance, {MAX_COMPLIANCE:g})")
+        selection = replace(selection, kept=tuple(nm for nm in selection.kept if nm not in loose))
+        model.g = g0.copy()
+    idx = [model.index[nm] for nm in selection.kept]
     x = x0.copy()
     x[idx] = z
     r = (model.predict(x) - y).reshape(n, 3)
     norms = np.linalg.norm(r, axis=1)
     nom_norms = reg.residuals_m if reg.residuals_m is not None else np.full(n, np.nan)
-    Jk = jac(z)
-    rw = residuals(z)
-    dof = max(len(rw) - len(idx), 1)
-    sigma2 = float(rw @ rw / dof)
-    try:
-        cov = sigma2 * np.linalg.inv(Jk.T @ Jk)
-        std = {nm: float(np.sqrt(max(cov[k, k], 0.0))) for k, nm in enumerate(selection.kept)}
-    except np.linalg.LinAlgError:
-        std = {}
     values = {nm: float(x[model.index[nm]]) for nm in selection.kept if nm not in REGISTRATION_NAMES}
     # Report the registration in its absolute form (the rotation re-centred).
     cal = model.to_calibration(x, source=source, fit_compliance=fit_compliance)

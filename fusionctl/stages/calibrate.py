@@ -53,6 +53,8 @@ class CalibrationData:
     y: np.ndarray
     weights: np.ndarray
     runs: list[str]
+    qd: np.ndarray | None = None              # joint rates/accelerations (zero at standstills);
+    qdd: np.ndarray | None = None             # None without moving samples
     n_static: int = 0
     n_motion: int = 0
     static_q: np.ndarray | None = None        # the standstill points alone, with the controller's
@@ -106,24 +108,31 @@ def _static_points(inputs: RunInputs, settle_s: float, min_dwell_s: float
             np.array(ps).reshape(-1, 3) if rpd_ok else None, np.array(Rs).reshape(-1, 3, 3) if rpd_ok else None)
 
 
-def _motion_points(inputs: RunInputs, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
-    q_all = _numpy(inputs.robot, Q, inputs.rd.aligned_stream("robot"))
+def _motion_points(inputs: RunInputs, rate_hz: float, lowpass_hz: float = 20.0
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Tracker samples thinned to ``rate_hz`` with the encoder angles, rates and accelerations
+    (zero-phase filtered as the fk estimator's dynamic model) at their times."""
+    robot_file = inputs.rd.aligned_stream("robot")
+    q_all = _numpy(inputs.robot, Q, robot_file)
+    qd_all = _numpy(inputs.robot, QD, robot_file) if _has(inputs.robot, QD) else None
     t_y, y = inputs.tracker_t, inputs.tracker_xyz
     keep = np.flatnonzero(np.all(np.isfinite(y), axis=1))
     if len(keep) == 0:
-        return np.zeros((0, 6)), np.zeros((0, 3))
+        return np.zeros((0, 6)), np.zeros((0, 3)), np.zeros((0, 6)), np.zeros((0, 6))
     span = (t_y[keep[-1]] - t_y[keep[0]]) * 1e-9
     step = max(1, int(len(keep) / max(span * rate_hz, 1)))
     keep = keep[::step]
-    qi, valid = metrics.interpolate(inputs.robot_t, q_all, t_y[keep])
-    return qi[valid], y[keep][valid]
+    rate, acc = elastic.smoothed_rates((inputs.robot_t - inputs.robot_t[0]) * 1e-9, q_all, qd_all, lowpass_hz)
+    qi, valid = metrics.interpolate(inputs.robot_t, np.hstack([q_all, rate, acc]), t_y[keep])
+    qi = qi[valid]
+    return qi[:, :6], y[keep][valid], qi[:, 6:12], qi[:, 12:]
 
 
 def calibration_data(run_dirs: Sequence[str | Path], *, settle_s: float = 0.15, min_dwell_s: float = 0.3,
                      motion: bool = False, motion_rate_hz: float = 10.0, motion_weight: float = 0.1,
                      loaded: dict[Path, RunInputs] | None = None) -> CalibrationData:
     """The points of ``run_dirs`` to calibrate on (static averages, and moving samples if asked)."""
-    qs, ys, ws, names = [], [], [], []
+    qs, ys, ws, names, qds, qdds = [], [], [], [], [], []
     sq, sp, sR = [], [], []
     n_static = n_motion = 0
     for d in run_dirs:
@@ -132,19 +141,24 @@ def calibration_data(run_dirs: Sequence[str | Path], *, settle_s: float = 0.15, 
         qs.append(q)
         ys.append(y)
         ws.append(np.ones(len(q)))
+        qds.append(np.zeros_like(q))
+        qdds.append(np.zeros_like(q))
         n_static += len(q)
         sq.append(q)
         sp.append(p_rpd)
         sR.append(R_rpd)
         if motion:
-            qm, ym = _motion_points(inputs, motion_rate_hz)
+            qm, ym, qdm, qddm = _motion_points(inputs, motion_rate_hz)
             qs.append(qm)
             ys.append(ym)
+            qds.append(qdm)
+            qdds.append(qddm)
             ws.append(np.full(len(qm), motion_weight))
             n_motion += len(qm)
         names.append(inputs.name)
     rpd = all(p is not None for p in sp)
     return CalibrationData(q=np.concatenate(qs), y=np.concatenate(ys), weights=np.concatenate(ws), runs=names,
+                           qd=np.concatenate(qds) if motion else None, qdd=np.concatenate(qdds) if motion else None,
                            n_static=n_static, n_motion=n_motion, static_q=np.concatenate(sq),
                            rpd_p=np.concatenate(sp) if rpd else None, rpd_R=np.concatenate(sR) if rpd else None)
 
@@ -268,7 +282,7 @@ def calibrate_runs(run_dirs: Sequence[str | Path], out: str | Path | None, *, ro
     source = f"fusionctl {__version__} calibrate on {', '.join(data.runs)}"
     try:
         ident = identify(spec, tool, data.q, data.y, weights=data.weights, fit_compliance=fit_compliance,
-                         tolerance=tolerance, source=source)
+                         tolerance=tolerance, qd=data.qd, qdd=data.qdd, source=source)
     except EvaluationError as exc:
         raise EvaluationError(f"{exc.message} (runs {', '.join(data.runs)}: {data.n_static} standstill points"
                               + (f", {data.n_motion} moving samples" if motion else "") + ")") from None
