@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -34,8 +33,7 @@ import polars as pl
 from scipy.spatial.transform import Rotation
 
 from fusionctl import __version__
-from fusionctl.core import iso9283, metrics
-from fusionctl.core import elastic
+from fusionctl.core import elastic, iso9283, metrics
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.noise import Segment, pooled_sigma, standstill_segments
 from fusionctl.core.registration import Registration, fit_registration
@@ -43,6 +41,7 @@ from fusionctl.core.robot import Calibration, RobotSpec, Tool
 from fusionctl.errors import ConfigError, EvaluationError, FusionError, unknown_choice
 from fusionctl.io.atomic import write_text
 from fusionctl.io.parquet import read_table, write_table
+from fusionctl.jsonsafe import json_safe
 from fusionctl.robots import load_calibration, load_robot, load_tool
 from fusionctl.rundir import RunDir, RunInfo, read_run_toml
 
@@ -634,21 +633,6 @@ def _span(t_ns: np.ndarray) -> str:
     return f"{t_ns[0] * 1e-9:.3f}..{t_ns[-1] * 1e-9:.3f} s" if len(t_ns) else "empty"
 
 
-def _clean(obj: Any) -> Any:
-    """JSON-safe: NaN/inf become null, numpy scalars plain numbers."""
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
-
-
 def evaluate_run(run_dir: str | Path, *, mode: str | None = None, registration: Any = None,
                  source: str = "rpd", estimators: Sequence[str] | None = None,
                  siblings: Sequence[str | Path] | None = None,
@@ -751,7 +735,7 @@ def evaluate_run(run_dir: str | Path, *, mode: str | None = None, registration: 
     }
     if truth_t is not None:
         out["truth_iso9283"] = iso_characteristics(cmd_tx, [(truth_t, truth_xyz)], feed)
-    out = _clean(out)
+    out = json_safe(out)
 
     rd = inputs.rd
     ref_df = pl.DataFrame({"t_ns": t_tr, "x": ref[:, 0], "y": ref[:, 1], "z": ref[:, 2]}).with_columns(
@@ -759,7 +743,7 @@ def evaluate_run(run_dir: str | Path, *, mode: str | None = None, registration: 
     write_table(ref_df, rd.evaluation / "reference.parquet",
                 metadata={"evaluation": {"what": "tracker TCP in base", "registration_mode": fit.mode,
                                          "source": fit.source}})
-    write_text(rd.evaluation / "registration.json", json.dumps(_clean(fit.to_dict()), indent=2) + "\n")
+    write_text(rd.evaluation / "registration.json", json.dumps(json_safe(fit.to_dict()), indent=2) + "\n")
     write_text(rd.evaluation / "metrics.json", json.dumps(out, indent=2) + "\n")
     return out
 
@@ -820,7 +804,7 @@ def summarize_campaign(run_dirs: Sequence[str | Path]) -> dict[str, Any]:
                     commands[0], paths, feed, commands=commands)
         entry["iso9283"] = iso
         out_groups.append(entry)
-    return _clean({"fusionctl_version": __version__, "groups": out_groups, "skipped": skipped})
+    return json_safe({"fusionctl_version": __version__, "groups": out_groups, "skipped": skipped})
 
 
 def write_summary(run_dirs: Sequence[str | Path], out: str | Path) -> dict[str, Any]:
