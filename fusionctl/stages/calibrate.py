@@ -31,8 +31,7 @@ import numpy as np
 import polars as pl
 
 from fusionctl import __version__
-from fusionctl.core import metrics
-from fusionctl.core import elastic
+from fusionctl.core import elastic, metrics
 from fusionctl.core.identification import GaugeAlignment, IdentificationResult, align_gauge, identify
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.robot import Calibration, RobotSpec, Tool
