@@ -200,15 +200,20 @@ def xy_overlay(data: RunData) -> Figure:
         ax.plot(x, y, label=_label(tr.label), **_style(tr))
     ext = _extent_mm(traces)
     _start_arrow(ax, data, ext)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x in base (mm)")
-    ax.set_ylabel("y in base (mm)")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    meta.png = _png(fig)
+    meta.png = _plan_view_png(fig, ax)
     meta.caption = ("Tool centre point in the robot base frame. The tracker measures the reflector "
                     "(SMR); it is mapped to the TCP with registration.json and the tool orientation. "
                     "The red arrow shows the direction of motion.")
     return meta
+
+
+def _plan_view_png(fig: MplFigure, ax) -> bytes:
+    """The PNG of a path drawn in the base xy-plane: equal scales, mm labels, legend outside."""
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x in base (mm)")
+    ax.set_ylabel("y in base (mm)")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return _png(fig)
 
 
 def _corner(data: RunData) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -332,11 +337,7 @@ def fk_rpd_tracker(data: RunData) -> Figure:
     if lines:
         ax.text(0.01, 0.01, "\n".join(lines), transform=ax.transAxes, fontsize=8, va="bottom",
                 bbox={"boxstyle": "round,pad=0.3", "fc": "white", "ec": "#cccccc"})
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x in base (mm)")
-    ax.set_ylabel("y in base (mm)")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    meta.png = _png(fig)
+    meta.png = _plan_view_png(fig, ax)
     meta.caption = ("Forward kinematics of the encoder angles with the run's robot model (FK), the "
                     "controller's own TCP (RPD) and the tracker. A constant displacement of FK is "
                     "a kinematic-model error (the paper's finding).")
