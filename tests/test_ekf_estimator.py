@@ -166,19 +166,13 @@ def test_a_diverging_filter_stops_the_run_and_writes_nothing(run_copy):
     assert not (run_copy / "estimates" / "ekf.parquet").exists()
 
 
-# --- end to end on one simulated run (skipped until simulate + ingest exist) ---------------------
+# --- end to end on one simulated run ---------------------------------------------------------------
 
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
-    try:
-        from fusionctl.sim import simulate_campaign  # noqa: F401
-        from fusionctl.stages.ingest import ingest_run  # noqa: F401
-    except ImportError as exc:
-        pytest.skip(f"simulator or ingest not available: {exc}")
     out = tmp_path_factory.mktemp("sim") / "camp"
     res = invoke("simulate", "--path", "triangle", "--feed", "150", "--reps", "1", "--seed", "5", "--out", out)
-    if res.exit_code != 0:
-        pytest.skip(f"fusionctl simulate failed: {res.output.strip()}")
+    assert res.exit_code == 0, res.output
     run = next(p for p in out.iterdir() if p.is_dir())
     res = invoke("ingest", run)
     assert res.exit_code == 0, res.output
@@ -187,21 +181,10 @@ def simulated(tmp_path_factory):
 
 def true_robot(run):
     """The simulator's true robot: DH deltas, compliance 1/stiffness and the mounted tool."""
-    import dataclasses
-
-    from fusionctl.core.robot import OpticalSensor
     from fusionctl.estimators import RobotContext
+    from fusionctl.sim.truth import true_robot as from_truth
 
-    _, meta = read_table(run / "truth.parquet")
-    tr = meta["truth"]
-    cal = Calibration(robot="ur5e", source="truth",
-                      joint_compliance=tuple(1.0 / k for k in tr["joints"]["stiffness_nm_rad"]),
-                      **{f"delta_{n}": tuple(tr["true_calibration"][f"delta_{n}"]) for n in ("theta", "a", "d", "alpha")})
-    t = tr["tool"]
-    tool = dataclasses.replace(load_tool("sensing-unit"), T_flange_tool=np.array(t["T_flange_tool"]),
-                               T_tool_imu=np.array(t["T_tool_imu"]), smr_tool=tuple(t["smr_tool_m"]),
-                               optical=tuple(OpticalSensor(name=o["name"], xyz=tuple(o["xyz_m"]),
-                                                           axis=tuple(o["axis_tool"])) for o in t["optical"]))
+    cal, tool = from_truth(read_table(run / "truth.parquet")[1]["truth"], load_tool("sensing-unit"))
     return RobotContext.build(load_robot("ur5e"), tool, cal)
 
 

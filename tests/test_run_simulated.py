@@ -3,14 +3,16 @@ against the simulator's truth (truth.parquet tcp_x..z)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from fusionctl.cli import cli
-from fusionctl.core.robot import Calibration
 from fusionctl.io.parquet import read_table
-from fusionctl.robots import calibration_to_toml
+from fusionctl.robots import calibration_to_toml, load_tool
+from fusionctl.sim.truth import true_robot
 
 pytestmark = pytest.mark.slow
 
@@ -26,13 +28,10 @@ def sim_run(tmp_path_factory):
     res = runner.invoke(cli, ["ingest", str(run)], catch_exceptions=False)
     assert res.exit_code == 0, res.output
     truth, meta = read_table(run / "truth.parquet")
-    t = meta["truth"]
-    deltas = {k: tuple(t["true_calibration"][k]) for k in ("delta_theta", "delta_a", "delta_d", "delta_alpha")}
     # the simulator's robot: its DH deltas, and its joint stiffness as compliance
-    compliance = tuple(1.0 / np.asarray(t["joints"]["stiffness_nm_rad"]))
-    (run / "true-rigid.toml").write_text(calibration_to_toml(Calibration(robot="ur5e", **deltas)))
-    (run / "true.toml").write_text(calibration_to_toml(Calibration(robot="ur5e", joint_compliance=compliance,
-                                                                   **deltas)))
+    true, _ = true_robot(meta["truth"], load_tool())
+    (run / "true-rigid.toml").write_text(calibration_to_toml(replace(true, joint_compliance=None)))
+    (run / "true.toml").write_text(calibration_to_toml(true))
     return run, truth
 
 

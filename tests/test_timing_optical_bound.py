@@ -25,13 +25,13 @@ from fusionctl.core.clock_bounds import (
     clock_bound, optical_clock_bound, optical_regressors, probability_all_within, sigma_needed,
 )
 from fusionctl.core.kinematics import RobotKinematics
-from fusionctl.core.robot import Calibration, OpticalSensor, Tool
 from fusionctl.core.timing import TimingConfig, estimate_stream, mapping_error_s, reference_motion
 from fusionctl.io import detect
 from fusionctl.io.parquet import read_table
 from fusionctl.robots import load_robot, load_tool
 from fusionctl.sim import simulate_campaign
 from fusionctl.sim.spec import single_path_spec
+from fusionctl.sim.truth import true_robot
 
 TARGET_S = 5e-4
 REALISATIONS = 40
@@ -128,17 +128,8 @@ def _true_bound(run: Path, t_dev: np.ndarray, epoch: float, prior_ppm: float):
     opt_cfg = doc["simulation"]["optical"]
     df, meta = read_table(run / "truth.parquet")
     truth = meta["truth"]
-    nominal_tool = load_tool(doc["tool"])
-    tt = truth["tool"]
-    tool = Tool(name=nominal_tool.name, T_flange_tool=np.array(tt["T_flange_tool"]),
-                T_tool_imu=np.array(tt["T_tool_imu"]),
-                optical=tuple(OpticalSensor(o["name"], tuple(o["xyz_m"]), tuple(o["axis_tool"]))
-                              for o in tt["optical"]),
-                smr_tool=tuple(tt["smr_tool_m"]), mass=nominal_tool.mass, com_flange=nominal_tool.com_flange)
-    cal = truth["true_calibration"]
-    kin = RobotKinematics(load_robot(doc["robot"]), Calibration(
-        robot=cal["robot"], delta_theta=tuple(cal["delta_theta"]), delta_a=tuple(cal["delta_a"]),
-        delta_d=tuple(cal["delta_d"]), delta_alpha=tuple(cal["delta_alpha"])), tool)
+    cal, tool = true_robot(truth, load_tool(doc["tool"]), compliance=False)
+    kin = RobotKinematics(load_robot(doc["robot"]), cal, tool)
     q = df.select([f"q_{i}" for i in range(6)]).to_numpy()
     t_ns = df["t_ns"].to_numpy()
     t = (t_ns - t_ns[0]) * 1e-9

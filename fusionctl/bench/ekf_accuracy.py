@@ -21,7 +21,6 @@ minutes (25 runs); ``--quick`` takes 5.
 
 from __future__ import annotations
 
-import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -32,21 +31,12 @@ AXES = ("x", "y", "z")
 
 
 def _true_context(run: Path):
-    from fusionctl.core.robot import Calibration, OpticalSensor
     from fusionctl.estimators import RobotContext
     from fusionctl.io.parquet import read_table
     from fusionctl.robots import load_robot, load_tool
+    from fusionctl.sim.truth import true_robot
 
-    _, meta = read_table(run / "truth.parquet")
-    tr = meta["truth"]
-    cal = Calibration(robot="ur5e", source="simulator truth",
-                      joint_compliance=tuple(1.0 / k for k in tr["joints"]["stiffness_nm_rad"]),
-                      **{f"delta_{n}": tuple(tr["true_calibration"][f"delta_{n}"]) for n in ("theta", "a", "d", "alpha")})
-    t = tr["tool"]
-    tool = dataclasses.replace(load_tool("sensing-unit"), T_flange_tool=np.array(t["T_flange_tool"]),
-                               T_tool_imu=np.array(t["T_tool_imu"]), smr_tool=tuple(t["smr_tool_m"]),
-                               optical=tuple(OpticalSensor(name=o["name"], xyz=tuple(o["xyz_m"]),
-                                                           axis=tuple(o["axis_tool"])) for o in t["optical"]))
+    cal, tool = true_robot(read_table(run / "truth.parquet")[1]["truth"], load_tool("sensing-unit"))
     return RobotContext.build(load_robot("ur5e"), tool, cal)
 
 

@@ -132,3 +132,27 @@ def build_world(spec: SimulateSpec, rng: np.random.Generator) -> World:
     tool_true = _perturb_tool(tool, spec, rng)
     return World(nominal=nominal, tool_nominal=tool, tool_true=tool_true, true_calibration=true_cal,
                  controller_calibration=ctrl_cal, T_tracker_base=_tracker_pose(spec, rng))
+
+
+def true_robot(truth_meta: dict, nominal_tool: Tool, *, robot: str = "ur5e",
+               compliance: bool = True) -> tuple[Calibration, Tool]:
+    """The simulated world's robot from truth.parquet's ``truth`` metadata: the true DH deltas
+    (and, with ``compliance``, 1/stiffness of the joints) and the sensing unit as mounted
+    (``nominal_tool`` when the metadata has no tool).
+
+    For tests, benchmarks and scoring only: no estimator may see it.
+    """
+    tc = truth_meta["true_calibration"]
+    comp = tuple(1.0 / float(k) for k in truth_meta["joints"]["stiffness_nm_rad"]) if compliance else None
+    cal = Calibration(robot=str(tc.get("robot", robot)), source="simulator truth", joint_compliance=comp,
+                      **{k: tuple(float(v) for v in tc[k]) for k in ("delta_theta", "delta_a", "delta_d",
+                                                                     "delta_alpha")})
+    t = truth_meta.get("tool")
+    if t is None:
+        return cal, nominal_tool
+    tool = dataclasses.replace(
+        nominal_tool, T_flange_tool=np.array(t["T_flange_tool"]), T_tool_imu=np.array(t["T_tool_imu"]),
+        smr_tool=tuple(t["smr_tool_m"]),
+        optical=tuple(OpticalSensor(name=o["name"], xyz=tuple(o["xyz_m"]), axis=tuple(o["axis_tool"]))
+                      for o in t["optical"]))
+    return cal, tool

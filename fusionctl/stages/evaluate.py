@@ -262,12 +262,12 @@ def source_poses(inputs: RunInputs, source: str) -> SourcePoses:
 
 
 def _true_calibration(inputs: RunInputs) -> Calibration | None:
-    tc = inputs.truth_meta.get("true_calibration")
-    if not isinstance(tc, dict):
+    """The simulated robot's true DH deltas (link angles are the truth's, so no compliance)."""
+    if not isinstance(inputs.truth_meta.get("true_calibration"), dict):
         return None
-    kw = {k: tuple(float(v) for v in tc[k]) for k in ("delta_theta", "delta_a", "delta_d", "delta_alpha")
-          if k in tc}
-    return Calibration(robot=inputs.spec.name, **kw)
+    from fusionctl.sim.truth import true_robot
+
+    return replace(true_robot(inputs.truth_meta, inputs.tool, compliance=False)[0], robot=inputs.spec.name)
 
 
 # --- registration data and fits --------------------------------------------------------------
