@@ -116,3 +116,11 @@ def test_dropout_rows_keep_their_time(tmp_path):
     df = tracker.read(_timed(tmp_path / "d.csv", rows)).table
     assert np.diff(df["t_ns"].to_numpy()).tolist() == [2_000_000] * 5
     assert df["x"].null_count() == 3
+
+
+def test_a_time_beyond_int64_nanoseconds_names_its_line(tmp_path):
+    rows = [[f"{k / 490:.6f}", "2000", "2500", "500"] for k in range(6)]
+    rows[3][0] = "1e300"                                 # a corrupted time stamp
+    with pytest.raises(DataError) as exc:
+        tracker.read(_timed(tmp_path / "t.csv", rows))
+    assert exc.value.line == 4 + 4 and exc.value.column == "Time [s]" and "out of range" in exc.value.message

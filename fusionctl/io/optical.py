@@ -106,7 +106,7 @@ def read(path: str | Path, options: dict[str, Any] | None = None) -> Stream:
     text.check_finite(values, [tcol, *dcols], file=path, first_line=d.first_line)
     if not opts.distance_unit:
         _whole_micrometres(values, [c for c, u in zip(dcols, units) if u in ("um", "µm")], path, d.first_line)
-    t_ns = text.time_to_ns(values[tcol], tunit)
+    t_ns = text.time_to_ns(values[tcol], tunit, file=path, first_line=d.first_line)
     keep, dropped = text.ordered_rows(t_ns, d.raw, file=path, first_line=d.first_line, column=tcol)
     t_ns = t_ns[keep]
     text.check_rate(t_ns, min_hz=opts.min_rate_hz, max_hz=MAX_RATE_HZ, device="speed sensor DAQ", file=path,

@@ -313,9 +313,16 @@ def _read_whitespace(path: Path, first_line: int, names: list[str]) -> pl.DataFr
     return pl.DataFrame(rows, schema={n: pl.String for n in names}, orient="row")
 
 
-def time_to_ns(values: pl.Series, unit: str) -> np.ndarray:
+def time_to_ns(values: pl.Series, unit: str, *, file: str | Path, first_line: int) -> np.ndarray:
+    """Finite times in ``unit`` as int64 ns; a time beyond int64's ±292 years is a DataError."""
     scale = {"s": 1e9, "ms": 1e6, "us": 1e3, "ns": 1.0}[unit]
-    return np.round(values.to_numpy() * scale).astype(np.int64)
+    with np.errstate(over="ignore"):          # 1e300 s * 1e9 -> inf, reported below
+        ns = np.round(values.to_numpy() * scale)
+    beyond = np.flatnonzero(~(np.abs(ns) < 2.0**63))
+    if beyond.size:
+        raise DataError(f"time {values[int(beyond[0])]!r} {unit} is out of range (beyond ±292 years in ns)",
+                        file=file, line=first_line + int(beyond[0]), column=values.name)
+    return ns.astype(np.int64)
 
 
 def ordered_rows(t_ns: np.ndarray, raw: pl.DataFrame, *, file: str | Path, first_line: int,

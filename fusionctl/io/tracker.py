@@ -137,7 +137,7 @@ def read(path: str | Path, options: dict[str, Any] | None = None, *, format: str
     if tcol:
         text.check_finite(values, [tcol], file=path, first_line=d.first_line, what="time")
         tunit = opts.time_unit or (_unit_of(tcol) if _unit_of(tcol) in ("s", "ms", "us", "ns") else "") or "s"
-        t_ns = text.time_to_ns(values[tcol], tunit)
+        t_ns = text.time_to_ns(values[tcol], tunit, file=path, first_line=d.first_line)
         keep, dropped = text.ordered_rows(t_ns, d.raw, file=path, first_line=d.first_line, column=tcol)
         if preset == "timed":
             text.check_rate(t_ns[keep], min_hz=opts.min_rate_hz, max_hz=MAX_RATE_HZ, device="laser tracker",
