@@ -82,10 +82,7 @@ def test_real_fixtures(tmp_path):
 
 @pytest.mark.parametrize("xsens_file, check", [
     (MT2022, lambda rep: rep["rate_source"] == "assumed" and rep["time_base"] == "PacketCounter / rate"),
-    pytest.param(MT40, lambda rep: rep["packets_missing"] == 68 and rep["missing_packets"][:2] == [35169, 35176],
-                 marks=pytest.mark.xfail(strict=True, reason=(
-                     "fusionctl.core.timing._signals_imu selects acc_x..z without checking that the IMU "
-                     "stream has them (this export is orientation-only) and crashes with ColumnNotFoundError"))),
+    (MT40, lambda rep: rep["packets_missing"] == 68 and rep["missing_packets"][:2] == [35169, 35176]),
 ])
 def test_every_xsens_fixture_ingests(tmp_path, xsens_file, check):
     run = make_run(tmp_path / "r", {"robot": RTDE, "imu": xsens_file})
@@ -93,6 +90,86 @@ def test_every_xsens_fixture_ingests(tmp_path, xsens_file, check):
     assert res.exit_code == 0, res.output
     rep = read_metadata(run / "streams" / "imu.parquet")["ingest"]
     assert check(rep)
+
+
+def test_orientation_only_xsens_export_ingests_and_says_why_it_is_not_aligned(tmp_path):
+    """The 40 Hz MT Manager export holds orientation matrices only, no acceleration. Such an IMU
+    is aligned from its rotation; this robot log stands still, so timing.json says that, and
+    the stream itself is read completely."""
+    run = make_run(tmp_path / "r", {"robot": RTDE, "imu": MT40})
+    res = ingest(str(run))
+    assert res.exit_code == 0, res.output
+    imu, meta = read_table(run / "streams" / "imu.parquet", schema="imu")
+    assert imu.height == 1459 and meta["ingest"]["rate_hz"] == 40.0
+    assert imu.columns == ["t_ns", "packet_counter", "mat_11", "mat_21", "mat_31", "mat_12", "mat_22", "mat_32",
+                           "mat_13", "mat_23", "mat_33"]
+    # time base PacketCounter / 40 Hz; the first row of the file: 35166, Mat[1][1] -0.099890, Mat[2][1] -0.036878
+    assert imu["t_ns"][0] == 35166 * 25_000_000 and imu["packet_counter"][0] == 35166
+    assert imu["mat_11"][0] == -0.09989 and imu["mat_21"][0] == -0.036878 and imu["mat_33"][0] == -0.047036
+    entry = json.loads((run / "timing.json").read_text())["streams"]["imu"]
+    assert entry["offset_s"] is None and entry["confidence"] == 0.0 and entry["manual"] is False
+    assert entry["method"] == "xcorr imu angular speed from orientation (mat_*)"
+    assert entry["reason"] == ("no rotation: the robot never turns the imu faster than 0.02 rad/s during the robot "
+                               "recording (max 0 rad/s); without acceleration the imu is aligned from its rotation")
+    assert entry["epoch_device_s"] == pytest.approx(0.5 * (imu["t_ns"][0] + imu["t_ns"][-1]) * 1e-9, abs=1e-9)
+    assert "imu: clock offset not estimated (no rotation" in res.stderr and "imu_offset_s" in res.stderr
+    assert not (run / "aligned" / "imu.parquet").exists()
+    assert not any(c.startswith("imu.") for c in pl.read_parquet_schema(run / "aligned" / "resampled_100hz.parquet"))
+
+
+def _turning_run(root: Path, *, offset_s: float) -> Path:
+    """20 s of a UR5e turning its base joint (RTDE actual_q at 500 Hz) and a 100 Hz Xsens export of
+    orientation quaternions only (Quat_q0..q3, the sensing unit's imu frame in a navigation frame
+    turned 25 deg from the base), on an IMU clock with t_ref = t_imu + offset_s."""
+    from scipy.spatial.transform import Rotation
+
+    from fusionctl.core.kinematics import RobotKinematics
+    from fusionctl.robots import load_robot, load_tool
+
+    kin = RobotKinematics(load_robot("ur5e"), tool=load_tool("sensing-unit"))
+    home = np.array([0.0, -1.9, 1.9, -1.5707963, -1.5707963, 0.0])
+
+    def q_at(t):      # base joint: two incommensurate sines, up to ~0.6 rad/s
+        q = np.tile(home, (t.size, 1))
+        q[:, 0] += 0.3 * np.sin(2 * np.pi * t / 6.0) + 0.1 * np.sin(2 * np.pi * t / 2.3)
+        return q
+
+    (root / "raw").mkdir(parents=True)
+    t_r = np.arange(0.0, 20.0, 0.002)
+    q = q_at(t_r)
+    rows = [f"{float(100.0 + t)!r} " + " ".join(repr(float(v)) for v in qk) for t, qk in zip(t_r, q)]
+    (root / "raw" / "rtde.csv").write_bytes(("timestamp " + " ".join(Q) + "\r\r\n" + "\r\r\n".join(rows)
+                                             + "\r\r\n").encode())
+    t_i = np.arange(0.5, 19.5, 0.01)                       # IMU sample times on the robot clock (s)
+    R = Rotation.from_euler("z", 25, degrees=True) * Rotation.from_matrix(kin.poses(q_at(t_i), "imu")[:, :3, :3])
+    quat = R.as_quat()                                     # x y z w
+    stf = np.round((100.0 + t_i - offset_s) * 1e4).astype(np.int64)   # SampleTimeFine: 10 kHz ticks
+    lines = [f"{k % 65536:05d}\t{s}\t{w:.6f}\t{x:.6f}\t{y:.6f}\t{z:.6f}\n"
+             for k, (s, (x, y, z, w)) in enumerate(zip(stf, quat))]
+    (root / "raw" / "MT_00B4F00D-000.txt").write_text(
+        "// Start Time: Unknown\n// Update Rate: 100.0Hz\n// Filter Profile: general (39.1)\n"
+        "// Firmware Version: 1.8.2\nPacketCounter\tSampleTimeFine\tQuat_q0\tQuat_q1\tQuat_q2\tQuat_q3\n"
+        + "".join(lines))
+    (root / "run.toml").write_text('path = "turning"\nrobot = "ur5e"\n[devices.robot]\nfile = "raw/rtde.csv"\n'
+                                   '[devices.imu]\nfile = "raw/MT_00B4F00D-000.txt"\n')
+    return root
+
+
+def test_quaternion_only_imu_is_aligned_from_its_rotation(tmp_path):
+    run = _turning_run(tmp_path / "turning", offset_s=-0.75)
+    res = ingest(str(run))
+    assert res.exit_code == 0, res.output
+    entry = json.loads((run / "timing.json").read_text())["streams"]["imu"]
+    assert entry["method"].startswith("xcorr imu angular speed from orientation (quat_*) + least-squares")
+    # noise-free but for the 6 decimals of the export: within 20 us (measured 0.2 us, 0.08 ppm)
+    assert entry["offset_s"] == pytest.approx(-0.75, abs=2e-5) and abs(entry["drift_ppm"]) < 2.0
+    assert entry["confidence"] > 0.9 and entry["reference_source"] == "fk"
+    imu, meta = read_table(run / "aligned" / "imu.parquet", schema="imu")
+    assert meta["timing"]["offset_s"] == entry["offset_s"]
+    lag = (imu["t_ns"] - imu["t_device_ns"]).to_numpy()
+    assert np.abs(lag + 750_000_000).max() < 50_000                   # ns: offset and drift over 19 s
+    view = pl.read_parquet(run / "aligned" / "resampled_100hz.parquet")
+    assert view["imu.quat_w"].drop_nulls().len() > 1800 and not view["imu.gap"][500:1500].any()
 
 
 def test_ingest_twice_byte_identical(tmp_path):

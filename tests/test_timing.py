@@ -475,3 +475,193 @@ def test_clock_estimate_refuses_mapping_without_offset():
     with pytest.raises(AlignmentError, match="no motion"):
         est.to_ref(1.0)
     assert TimingConfig().max_offset_s == 5.0
+
+
+# --- memory-lean internals: the same numbers as the straightforward computation --------------
+def test_knot_spline_equals_scipy_cubic_spline_to_the_bit():
+    """_KnotSpline keeps only the knot slopes and evaluates in blocks; it must give exactly
+    CubicSpline's numbers (multi-column, uneven knots, beyond the ends, on the knots)."""
+    from scipy.interpolate import CubicSpline
+
+    from fusionctl.core.timing import _KnotSpline
+
+    rng = np.random.default_rng(12)
+    # (with exactly 3 knots scipy solves a dense system whose last bits depend on the column count)
+    for x in (0.3 + 0.002 * np.arange(5000), np.sort(rng.uniform(0.0, 10.0, 777)),
+              np.array([0.0, 0.5, 1.5, 1.6]), np.array([1.0, 2.0])):
+        y = rng.normal(size=(x.size, 4)).cumsum(axis=0)
+        at = np.concatenate([rng.uniform(x[0] - 0.05, x[-1] + 0.05, 3000), x, x[::-1]])
+        mine = _KnotSpline(x, y)
+        mine.BLOCK = 333                      # several blocks, one ending mid-way
+        np.testing.assert_array_equal(mine(at), CubicSpline(x, y, axis=0)(at))
+
+
+def test_problem_shares_spline_columns_and_predicts_as_the_stacked_spline():
+    """The IMU's extra regressors are its other axes: one spline column per distinct series,
+    and the prediction equals CubicSpline of the stacked (M, C, K) array bit for bit."""
+    from scipy.interpolate import CubicSpline
+
+    from fusionctl.core.timing import _Problem, _regressor_basis
+
+    rng = np.random.default_rng(13)
+    t_ref = 0.002 * np.arange(4000)
+    s_ref = rng.normal(size=(t_ref.size, 3)).cumsum(axis=0)
+    extra = np.stack([s_ref[:, [1, 2]], s_ref[:, [0, 2]], s_ref[:, [0, 1]]], axis=1)
+    extra[:5] = np.nan                        # NaN regressors count as 0
+    t_dev = np.sort(rng.uniform(0.5, 7.5, 700))
+    valid = np.ones(t_ref.size, bool)
+    valid[-3:] = False                        # the prediction is filled linearly there
+    basis, cols = _regressor_basis(t_ref, s_ref, valid, extra)
+    assert basis.shape[1] == 6               # 3 predictions + 3 regressors (they differ in the NaN rows)
+    assert cols.tolist() == [[0, 1, 2], [3, 4, 2], [5, 4, 1]]
+    prob = _Problem(t_ref, basis, cols, t_dev, rng.normal(size=(700, 3)), np.ones(700, bool), 4.0, "gain")
+    filled = s_ref.copy()
+    filled[-3:] = s_ref[-4]                   # np.interp holds the last valid value beyond it
+    stacked = np.concatenate([filled[:, :, None], np.nan_to_num(extra)], axis=2)
+    expect = CubicSpline(t_ref, stacked.reshape(t_ref.size, -1), axis=0)(
+        t_dev + 0.01 + 30e-6 * (t_dev - 4.0)).reshape(700, 3, 3)
+    got = prob.predict(0.01, 30.0)
+    np.testing.assert_array_equal(got, expect)
+    assert got.flags["C_CONTIGUOUS"]
+
+
+def test_reference_motion_in_blocks_equals_one_block(kin, monkeypatch):
+    """Poses are computed and interpolated block by block; any block size gives the same grid."""
+    import fusionctl.core.timing as timing
+
+    motion = triangle(loops=1)
+    streams, _ = cartesian_run(kin, motion, {}, seed=14)
+    rpd = streams["robot"]
+    rpd = pl.concat([rpd.slice(0, 900), rpd.slice(960, rpd.height)])        # a 0.12 s gap
+    rpd = rpd.with_columns(pl.when(pl.int_range(pl.len()) % 101 == 7).then(None)
+                           .otherwise(pl.col("actual_TCP_pose_4")).alias("actual_TCP_pose_4"))
+    fk, _ = joint_space_run(kin)
+    for robot in (rpd, fk["robot"]):
+        base = int(robot["t_ns"].min())
+        whole = timing.reference_motion(robot, kin, base)
+        monkeypatch.setattr(timing, "POSE_BLOCK", 37)
+        pieces = timing.reference_motion(robot.sample(fraction=1.0, shuffle=True, seed=1), kin, base)
+        monkeypatch.undo()
+        for a, b in ((whole.t, pieces.t), (whole.p_tool, pieces.p_tool), (whole.R_tool, pieces.R_tool),
+                     (whole.valid, pieces.valid)):
+            np.testing.assert_array_equal(a, b)
+        assert not whole.valid.all() if robot is rpd else whole.source == "fk"
+
+
+# --- an IMU without acceleration ---------------------------------------------------------------
+def _turning_imu_run(kin, seed=15):
+    """A joint-space motion that turns the tool (up to 0.6 rad/s); what an IMU clocked 0.8 s
+    behind and 70 ppm fast outputs besides acceleration: rate of turn in its own frame (mean
+    over the 10 ms sample, Pinocchio's frame velocity) and its orientation in a navigation
+    frame that is not the robot's (turned 40 deg about z), with 0.1 mrad of noise."""
+    from fusionctl.core.kinematics import FRAMES_LOCAL
+
+    home = np.array([0.0, -1.7, 1.9, -1.77, -1.57, 0.0])
+    moves = np.random.default_rng(11).uniform(-0.15, 0.15, (8, 6))
+    motion = Motion([home, *(home + m for m in moves), home], v=0.5, A=3.0, J=60.0, pause=0.4)
+    rng = np.random.default_rng(seed)
+    tr = np.arange(0.0, motion.T, 0.002)
+    q, _, _ = motion(tr)
+    robot = pl.DataFrame({"t_ns": _ns(tr), **{f"actual_q_{i}": q[:, i] + rng.normal(0, 5e-6, tr.size)
+                                              for i in range(6)}})
+    td, tref, truth = _dev_times(_clocks(motion, {"imu": (0.8, 70.0)})["imu"], 100.0)
+    sub = np.linspace(-0.005, 0.005, 11)
+    w = np.full(sub.size, 1.0)
+    w[[0, -1]] = 0.5
+    gyr = np.zeros((td.size, 3))
+    for dt_k, w_k in zip(sub, w / w.sum()):
+        qk, vk, _ = motion(tref + dt_k)
+        gyr += w_k * np.array([kin.velocity(a, b, "imu", FRAMES_LOCAL)[3:] for a, b in zip(qk, vk)])
+    qo, _, _ = motion(tref)
+    R_nav_imu = (Rotation.from_euler("z", 40, degrees=True) * Rotation.from_matrix(kin.poses(qo, "imu")[:, :3, :3])
+                 * Rotation.from_rotvec(rng.normal(0.0, 1e-4, (td.size, 3))))
+    gyr += np.array([0.003, 0.0, -0.002]) + rng.normal(0.0, 2e-3, gyr.shape)     # bias and noise
+    return robot, td, truth, gyr, R_nav_imu
+
+
+@pytest.mark.parametrize("signal", ["gyr", "gyr_empty_acc", "quat", "mat", "mat_transposed", "euler"])
+def test_imu_without_acceleration_is_aligned_from_its_rotation(kin, signal):
+    robot, td, truth, gyr, R = _turning_imu_run(kin)
+    quat, M, eul = R.as_quat(), R.as_matrix(), R.as_euler("ZYX")   # scipy: scalar last; yaw, pitch, roll
+    nan = np.full(td.size, np.nan)
+    cols = {"gyr": {"gyr_x": gyr[:, 0], "gyr_y": gyr[:, 1], "gyr_z": gyr[:, 2]},
+            # exported but empty acceleration columns (NaN, as MT Manager 2022 writes them) do not count
+            "gyr_empty_acc": {"acc_x": nan, "acc_y": nan, "acc_z": nan,
+                              "gyr_x": gyr[:, 0], "gyr_y": gyr[:, 1], "gyr_z": gyr[:, 2]},
+            "quat": {"quat_w": quat[:, 3], "quat_x": quat[:, 0], "quat_y": quat[:, 1], "quat_z": quat[:, 2]},
+            "mat": {f"mat_{i + 1}{j + 1}": M[:, i, j] for i in range(3) for j in range(3)},
+            # the other convention (world to sensor): the angular speed is the same
+            "mat_transposed": {f"mat_{i + 1}{j + 1}": M[:, j, i] for i in range(3) for j in range(3)},
+            "euler": {"euler_roll": eul[:, 2], "euler_pitch": eul[:, 1], "euler_yaw": eul[:, 0]}}[signal]
+    imu = pl.DataFrame({"t_ns": _ns(td), "packet_counter": np.arange(td.size), **cols})
+    aligned, timing = align_streams({"robot": robot, "imu": imu}, kin)
+    e = timing["streams"]["imu"]
+    err = _errors(timing, {"imu": truth})["imu"]
+    assert err < 2.5e-4 and err < 3.0 * e["mapping_sigma_s"], (err, e["mapping_sigma_s"])
+    assert e["confidence"] > 0.9 and e["correlation"] > 0.99
+    if signal.startswith("gyr"):
+        assert e["method"].startswith("xcorr imu angular rate (gyr_x..z) + least-squares offset+drift")
+        assert e["rms_rad_s"] < 3e-3 and "rms_m" not in e       # the gyro noise (2 mrad/s) plus the lag model
+    else:
+        kind = signal.split("_")[0]
+        assert e["method"].startswith(f"xcorr imu angular speed from orientation ({kind}_*)")
+        assert e["gain"][0] == pytest.approx(1.0, abs=0.03)
+    np.testing.assert_array_equal(aligned["imu"]["t_device_ns"].to_numpy(), imu["t_ns"].to_numpy())
+
+
+def test_orientation_only_imu_needs_the_robot_to_turn_it(kin):
+    # triangles with the tool pointing down: the TCP moves, the orientation never changes
+    motion = triangle(loops=2)
+    streams, truth = cartesian_run(kin, motion, _clocks(motion, {"imu": (0.5, 0.0)}), seed=16)
+    q = Rotation.from_matrix(R_DOWN @ _tool_frame(kin, "imu")[:3, :3]).as_quat()
+    imu = streams["imu"].select("t_ns", "packet_counter").with_columns(
+        **{f"quat_{a}": pl.lit(float(q[i])) for a, i in (("w", 3), ("x", 0), ("y", 1), ("z", 2))})
+    aligned, timing = align_streams({"robot": streams["robot"], "imu": imu}, kin)
+    e = timing["streams"]["imu"]
+    assert e["offset_s"] is None and e["confidence"] == 0.0 and "imu" not in aligned
+    assert e["reason"].startswith("no rotation: the robot never turns the imu faster than 0.02 rad/s during "
+                                  "the robot recording (max "), e["reason"]
+    assert e["reason"].endswith("rad/s); without acceleration the imu is aligned from its rotation")
+    assert e["method"] == "xcorr imu angular speed from orientation (quat_*)"
+
+
+def test_imu_with_nothing_to_compare_says_why(kin):
+    motion = triangle(loops=1)
+    streams, _ = cartesian_run(kin, motion, _clocks(motion, {"imu": (0.5, 0.0)}), seed=17)
+    mag_only = streams["imu"].select("t_ns", "packet_counter", mag_x=pl.lit(0.3), mag_y=pl.lit(0.0),
+                                     mag_z=pl.lit(-0.5))
+    aligned, timing = align_streams({"robot": streams["robot"], "imu": mag_only}, kin)
+    e = timing["streams"]["imu"]
+    assert e["offset_s"] is None and e["method"] == "none" and "imu" not in aligned
+    assert e["reason"] == ("the imu stream has no acceleration (acc_x..z), angular rate (gyr_x..z) or "
+                           "orientation (quat_*, mat_*, euler_*) to compare with the robot's motion")
+    # with a manual offset it is still aligned, by that offset
+    aligned, timing = align_streams({"robot": streams["robot"], "imu": mag_only}, kin,
+                                    manual={"imu_offset_s": 0.5})
+    assert timing["streams"]["imu"]["manual"] is True and timing["streams"]["imu"]["automatic"]["offset_s"] is None
+    assert (aligned["imu"]["t_ns"] - aligned["imu"]["t_device_ns"]).to_list() == [500_000_000] * mag_only.height
+
+
+def test_release_free_memory_returns_freed_heap_to_the_os():
+    """glibc serves 14 MB arrays (a one-hour log's columns) from its heap once its mmap
+    threshold has risen, and keeps them resident after they are freed; the trim returns them."""
+    import os
+
+    from fusionctl.core.memory import release_free_memory
+
+    def rss_mb() -> float:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+    if not os.path.exists("/proc/self/statm") or not release_free_memory():
+        pytest.skip("needs Linux with glibc")
+    big = np.ones(20_000_000 // 8)
+    del big                                   # raises glibc's mmap threshold to 20 MB
+    kept, freed = [], []
+    for k in range(24):                       # every fourth block stays: the heap cannot shrink from its top
+        (kept if k % 4 == 0 else freed).append(np.ones(14_000_000 // 8))
+    freed.clear()                             # 18 x 14 MB = 240 MB freed
+    before = rss_mb()
+    assert release_free_memory() is True
+    assert before - rss_mb() > 180.0
+    assert sum(a.size for a in kept) == 6 * (14_000_000 // 8)

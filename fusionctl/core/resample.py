@@ -212,8 +212,10 @@ def _check_methods(methods: Mapping[str, str] | None) -> None:
 
 def _resample_stream(stream: str, df: pl.DataFrame, grid: np.ndarray, rate_hz: float,
                      methods: Mapping[str, str]) -> dict[str, pl.Series]:
-    df = df.sort("t_ns").unique(subset="t_ns", keep="first", maintain_order=True)
     t_ns = df["t_ns"].to_numpy().astype(np.int64)
+    if not bool(np.all(t_ns[1:] > t_ns[:-1])):   # sorting copies every column: only when needed
+        df = df.sort("t_ns").unique(subset="t_ns", keep="first", maintain_order=True)
+        t_ns = df["t_ns"].to_numpy().astype(np.int64)
     t0 = int(grid[0]) if grid.size else 0
     ts = (t_ns - t0) * 1e-9
     tg = (grid - t0) * 1e-9
@@ -233,16 +235,20 @@ def _resample_stream(stream: str, df: pl.DataFrame, grid: np.ndarray, rate_hz: f
 
     out: dict[str, pl.Series] = {}
     done_rotvec: set[str] = set()
+    last_v, cached = None, None
     for c in cols:
         key = f"{stream}.{c}"
         dtype = df.schema[c]
         method = methods.get(key) or column_method(c, dtype)
         v = valid[c]
-        tc = ts[v]
-        cov, idx = coverage(tc, tg, max_gap)
+        if last_v is None or not np.array_equal(v, last_v):   # columns valid in the same rows share these
+            tc = ts[v]
+            cached = (tc, *coverage(tc, tg, max_gap), segment_bounds(tc, max_gap))
+            last_v = v
+        tc, cov, idx, segs = cached
+        cov = cov.copy()
         if c in informative:
             cov &= stream_cov
-        segs = segment_bounds(tc, max_gap)
         if method == "previous":
             vals = df[c].filter(pl.Series(v))
             take = np.where(cov, np.clip(idx, 0, max(tc.size - 1, 0)), 0)

@@ -10,6 +10,8 @@ of ``actual_q`` when it is missing) predicts that device measures:
     tracker  SMR position in the tracker frame  <->  SMR position from RPD (unknown rigid map)
     optical  velocity along each sensor axis    <->  RPD velocity of the os_k frame on its x axis
     imu      specific force in the imu frame    <->  R_imu^T (d^2/dt^2 p_imu - g) from RPD
+             without acc_*: rate of turn (gyr_*) <-> R_imu^T w from RPD, or the angular speed of
+             its orientation (quat_*, mat_*, euler_*) <-> the tool's angular speed
 
 ``estimate_clock`` does the work on plain arrays in two steps: a coarse search over every
 offset in +/-``max_offset_s`` by masked normalised cross-correlation on a uniform grid
@@ -18,7 +20,9 @@ least-squares refinement of offset *and* drift (with a weak prior on the drift) 
 the prediction is interpolated at the mapped device times and the device's own errors are
 projected out: per-channel gain and bias plus motion-dependent gain terms (optical), a
 3x3 map when the IMU turns, a rigid transform for the tracker. ``align_streams`` composes
-these for the streams/ tables; docs/timing.md explains the choices. No file I/O here.
+these for the streams/ tables; docs/timing.md explains the choices. A one-hour recording is
+1.8 M reference samples: the reference is built in blocks and the fit's spline keeps 8 bytes
+a knot and column (docs/timing.md "Memory"). No file I/O here.
 """
 
 from __future__ import annotations
@@ -37,9 +41,12 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
 from fusionctl.config import build_config
+from fusionctl.core.clock_bounds import optical_regressors
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
+from fusionctl.core.memory import release_free_memory
 from fusionctl.core.resample import GAP_FACTOR, coverage, median_period, segment_bounds
 from fusionctl.errors import AlignmentError, ConfigError, nearest
+from fusionctl.jsonsafe import json_safe
 
 REFERENCE = "robot"
 UNCERTAINTY_TARGET_S = 5e-4  # the issue's accuracy target
@@ -80,6 +87,9 @@ class TimingConfig:
         "unit": "m/s", "doc": "below this RPD speed the robot counts as standing still"})
     min_acc_m_s2: float = field(default=0.05, metadata={
         "unit": "m/s^2", "doc": "below this specific-force variation the IMU counts as seeing no motion"})
+    min_rate_rad_s: float = field(default=0.02, metadata={
+        "unit": "rad/s", "doc": "an IMU stream without acceleration is aligned from its rotation: below this "
+        "angular rate the robot counts as not turning it, and the IMU as seeing no rotation"})
     min_overlap_s: float = field(default=2.0, metadata={"unit": "s", "doc": "shortest overlap accepted"})
     coarse_rate_hz: float = field(default=200.0, metadata={"unit": "Hz", "doc": "grid of the coarse search"})
     speed_lowpass_hz: float = field(default=20.0, metadata={"unit": "Hz", "doc": "tracker/RPD velocity low-pass"})
@@ -131,24 +141,8 @@ class ClockEstimate:
         }
         if self.reason is not None:
             out["reason"] = self.reason
-        out.update(_jsonable(self.details))
+        out.update(json_safe(self.details, digits=12))   # 12 digits: byte-stable across BLAS threads
         return out
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (np.floating, float)):  # 12 significant digits: byte-stable across BLAS threads
-        return float(f"{float(obj):.12g}") if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
 
 
 def mapping_error_s(offset_s: float, drift_ppm: float, epoch_s: float,
@@ -205,10 +199,11 @@ def lowpass(t: np.ndarray, y: np.ndarray, valid: np.ndarray, cutoff_hz: float, *
         if b - a < min_len:
             continue
         sel = idx[a:b]
-        seg = y2[sel]
-        for _ in range(derivative):
-            seg = np.gradient(seg, tv[a:b], axis=0)
-        out[sel] = signal.sosfiltfilt(sos, seg, axis=0)
+        for c in range(y2.shape[1]):  # one column at a time: the same numbers, a third of the temporaries
+            seg = y2[sel, c]
+            for _ in range(derivative):
+                seg = np.gradient(seg, tv[a:b])
+            out[sel, c] = signal.sosfiltfilt(sos, seg)
         keep = (tv[a:b] >= tv[a] + edge) & (tv[a:b] <= tv[b - 1] - edge)
         ok[sel[keep]] = True
     return out.reshape(np.shape(y)), ok
@@ -295,18 +290,110 @@ def _kabsch(P: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, ym - R @ pm
 
 
+class _KnotSpline:
+    """Not-a-knot cubic spline through the columns of ``y`` (M knots x Q) at the knots ``x``.
+
+    The same numbers as ``CubicSpline(x, y, axis=0)``, to the last bit (tests/test_timing.py;
+    except with exactly 3 knots, where scipy's dense solve rounds by the column count), in less
+    memory: it keeps the knot slopes beside ``y`` (8 bytes per knot and column instead
+    of the 32 of the polynomial coefficients, built one column at a time) and evaluates in
+    blocks of ``BLOCK`` points. A one-hour robot log is 1.8 M knots.
+    """
+
+    BLOCK = 16384
+
+    def __init__(self, x: np.ndarray, y: np.ndarray):
+        self.x = np.ascontiguousarray(x, dtype=float)
+        self.y = np.asarray(y, dtype=float)   # a view is fine: rows are gathered
+        m, q = self.y.shape
+        self.s = np.zeros((m, q))
+        self.last = np.empty((2, q))   # the last interval's cubic and quadratic coefficients
+        for j in range(q):
+            spl = CubicSpline(self.x, self.y[:, j])
+            self.s[:-1, j] = spl.c[2]  # CubicSpline keeps the slope at each interval's left knot...
+            self.last[:, j] = spl.c[:2, -1]  # ...and not the one at the last knot: keep what needs it
+
+    def __call__(self, xe: np.ndarray) -> np.ndarray:
+        """(len(xe), Q) values; beyond the knots the end polynomials extend (as CubicSpline)."""
+        x, y, s = self.x, self.y, self.s
+        m = x.size
+        out = np.empty((len(xe), y.shape[1]))
+        for a in range(0, len(xe), self.BLOCK):
+            xb = xe[a:a + self.BLOCK]
+            i = np.searchsorted(x, xb, side="right") - 1
+            np.clip(i, 0, m - 2, out=i)
+            x0 = x[i]
+            h = (x[i + 1] - x0)[:, None]
+            # the coefficients of CubicHermiteSpline, in its order of operations
+            y0, s0 = y[i], s[i]
+            slope = y[i + 1] - y0
+            slope /= h
+            c0 = s0 + s[i + 1]
+            c0 -= 2 * slope
+            c0 /= h
+            c1 = slope - s0
+            c1 /= h
+            c1 -= c0
+            c0 /= h
+            end = i == m - 2
+            if end.any():
+                c0[end] = self.last[0]
+                c1[end] = self.last[1]
+            # and PPoly's evaluation: c3 + c2 z + c1 z^2 + c0 z^3, summed in this order
+            z = (xb - x0)[:, None]
+            z2 = z * z
+            z3 = z2 * z
+            r = out[a:a + self.BLOCK]
+            np.add(0.0, y0, out=r)
+            s0 *= z
+            r += s0
+            c1 *= z2
+            r += c1
+            c0 *= z3
+            r += c0
+        return out
+
+
+def _regressor_basis(t_ref: np.ndarray, s_ref: np.ndarray, valid_ref: np.ndarray,
+                     extra: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct reference series the fit interpolates: (M, Q) columns and cols (C, K), the
+    column of regressor k of channel c (k = 0: the prediction ``s_ref``, filled linearly where
+    it is not valid; k >= 1: ``extra`` (M x C x K-1), NaN as 0). The IMU's extra regressors are
+    its other axes, so they share columns."""
+    m, channels = s_ref.shape
+    k_all = 1 if extra is None else 1 + extra.shape[2]
+    basis = np.empty((m, channels * k_all))
+    cols = np.zeros((channels, k_all), dtype=np.intp)
+    good = None if valid_ref.all() else np.flatnonzero(valid_ref)
+    q = 0
+    for c in range(channels):
+        for k in range(k_all):
+            out = basis[:, q]
+            if k == 0:
+                out[:] = s_ref[:, c] if good is None else np.interp(t_ref, t_ref[good], s_ref[good, c])
+            else:
+                out[:] = extra[:, c, k - 1]
+                np.nan_to_num(out, copy=False)
+            same = next((j for j in range(q) if np.array_equal(basis[:, j].view(np.int64), out.view(np.int64))),
+                        None)
+            cols[c, k] = q if same is None else same
+            q += same is None
+    return basis[:, :q], cols
+
+
 class _Problem:
     """Residuals of device samples against the interpolated reference for a clock (offset, drift).
 
-    ``extra`` (M x C x K) are further regressors per channel (e.g. speed-dependent gain
-    terms) that enter the nuisance fit linearly beside the prediction itself.
+    ``basis`` and ``cols`` are ``_regressor_basis``'s: the prediction of each channel and
+    further regressors (e.g. speed-dependent gain terms) that enter the nuisance fit linearly
+    beside it. The problem keeps ``basis`` (no copy).
     """
 
-    def __init__(self, t_ref, s_ref, t_dev, s_dev, sel, epoch, nuisance, extra=None):
-        self.channels = s_ref.shape[1]
-        self.k = 1 if extra is None else 1 + extra.shape[2]
-        stacked = s_ref[:, :, None] if extra is None else np.concatenate([s_ref[:, :, None], extra], axis=2)
-        self.spline = CubicSpline(t_ref, stacked.reshape(len(t_ref), -1), axis=0)
+    def __init__(self, t_ref, basis, cols, t_dev, s_dev, sel, epoch, nuisance):
+        self.channels, self.k = cols.shape
+        self.cols = cols
+        self.spline = _KnotSpline(t_ref, basis)
+        self.distinct = bool(np.array_equal(cols.ravel(), np.arange(cols.size)))
         self.t_dev = t_dev[sel]
         self.y = s_dev[sel]
         self.epoch = epoch
@@ -315,8 +402,11 @@ class _Problem:
     def predict(self, offset_s: float, drift_ppm: float, t_dev: np.ndarray | None = None) -> np.ndarray:
         """(N, C, K) regressors at the mapped device times; [:, :, 0] is the prediction."""
         t = self.t_dev if t_dev is None else t_dev
-        out = self.spline(t + offset_s + drift_ppm * 1e-6 * (t - self.epoch))
-        return out.reshape(len(t), self.channels, self.k)
+        values = self.spline(t + offset_s + drift_ppm * 1e-6 * (t - self.epoch))
+        if self.distinct:
+            return values.reshape(len(t), self.channels, self.k)
+        # np.take keeps C order (v[:, cols] would not, and the fit's sums then round differently)
+        return np.take(values, self.cols, axis=1)
 
     def fit_nuisance(self, pred: np.ndarray, y: np.ndarray):
         if self.nuisance == "rigid":
@@ -327,7 +417,8 @@ class _Problem:
             X = np.column_stack([pred[:, c, :], np.ones(len(y))])
             scale = np.sqrt((X * X).mean(axis=0))
             scale[scale == 0] = 1.0
-            sol, *_ = np.linalg.lstsq(X / scale, y[:, c], rcond=None)
+            X /= scale
+            sol, *_ = np.linalg.lstsq(X, y[:, c], rcond=None)
             coefs[c] = sol / scale
         return coefs
 
@@ -339,10 +430,10 @@ class _Problem:
 
     def residual(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None,
                  fixed=None) -> np.ndarray:
-        pred = self.predict(offset_s, drift_ppm)
-        y = self.y
-        if mask is not None:
-            pred, y = pred[mask], y[mask]
+        if mask is None:
+            pred, y = self.predict(offset_s, drift_ppm), self.y
+        else:  # the spline only where it is needed (the window checks use a fraction of the samples)
+            pred, y = self.predict(offset_s, drift_ppm, self.t_dev[mask]), self.y[mask]
         params = fixed if fixed is not None else self.fit_nuisance(pred, y)
         return y - self.apply(pred, params)
 
@@ -434,10 +525,30 @@ def estimate_clock(t_ref: np.ndarray, s_ref: np.ndarray, t_dev: np.ndarray, s_de
     Offsets are searched in +/-``max_offset_s`` (None: every offset with enough overlap).
     Times should share a nearby base (subtract it first) to keep float precision.
     """
+    signals = {"s_ref": s_ref, "s_dev": s_dev, "coarse_ref": coarse_ref, "coarse_dev": coarse_dev,
+               "regressors_ref": regressors_ref}
+    del s_ref, s_dev, coarse_ref, coarse_dev, regressors_ref
+    return _estimate_clock(t_ref, t_dev, signals, max_offset_s=max_offset_s, valid_ref=valid_ref,
+                           valid_dev=valid_dev, nuisance=nuisance, signed=signed, drift_ppm=drift_ppm,
+                           max_drift_ppm=max_drift_ppm, drift_prior_ppm=drift_prior_ppm,
+                           coarse_rate_hz=coarse_rate_hz, min_overlap_s=min_overlap_s,
+                           min_correlation=min_correlation, epoch_device_s=epoch_device_s, label=label)
+
+
+def _estimate_clock(t_ref: np.ndarray, t_dev: np.ndarray, signals: dict[str, np.ndarray | None], *,
+                    max_offset_s: float | None, valid_ref: np.ndarray | None, valid_dev: np.ndarray | None,
+                    nuisance: str, signed: bool, drift_ppm: float | None, max_drift_ppm: float,
+                    drift_prior_ppm: float | None, coarse_rate_hz: float, min_overlap_s: float,
+                    min_correlation: float, epoch_device_s: float | None, label: str) -> ClockEstimate:
+    """``estimate_clock`` with its arrays in ``signals`` (keys s_ref, s_dev, coarse_ref,
+    coarse_dev, regressors_ref), which it empties: then nothing but this function holds them,
+    and it frees them once the fit's spline is built (a one-hour recording: ~100 MB each)."""
     t_ref = np.asarray(t_ref, float)
     t_dev = np.asarray(t_dev, float)
-    s_ref = np.asarray(s_ref, float).reshape(t_ref.size, -1)
-    s_dev = np.asarray(s_dev, float).reshape(t_dev.size, -1)
+    s_ref = np.asarray(signals.pop("s_ref"), float).reshape(t_ref.size, -1)
+    s_dev = np.asarray(signals.pop("s_dev"), float).reshape(t_dev.size, -1)
+    coarse_ref, coarse_dev = signals.pop("coarse_ref"), signals.pop("coarse_dev")
+    regressors_ref = signals.pop("regressors_ref")
     valid_ref = np.ones(t_ref.size, bool) if valid_ref is None else np.asarray(valid_ref, bool)
     valid_dev = np.ones(t_dev.size, bool) if valid_dev is None else np.asarray(valid_dev, bool)
     valid_ref = valid_ref & np.all(np.isfinite(s_ref), axis=1)
@@ -510,15 +621,15 @@ def estimate_clock(t_ref: np.ndarray, s_ref: np.ndarray, t_dev: np.ndarray, s_de
     if overlap_s < min_overlap_s or n_sel < 10:
         return fail(f"no overlap: at the best offset the {label} recording overlaps the reference by "
                     f"{overlap_s:.2f} s, less than {min_overlap_s:g} s", **details)
-    s_ref_filled = s_ref.copy()
-    if (~valid_ref).any():
-        good = np.flatnonzero(valid_ref)
-        for c in range(s_ref.shape[1]):
-            s_ref_filled[:, c] = np.interp(t_ref, t_ref[good], s_ref[good, c])
     extra = None
     if regressors_ref is not None:
-        extra = np.nan_to_num(np.asarray(regressors_ref, float).reshape(t_ref.size, s_ref.shape[1], -1))
-    prob = _Problem(t_ref, s_ref_filled, t_dev, s_dev, sel, epoch_device_s, nuisance, extra)
+        extra = np.asarray(regressors_ref, float).reshape(t_ref.size, s_ref.shape[1], -1)
+    basis, cols = _regressor_basis(t_ref, s_ref, valid_ref, extra)
+    # the basis holds what the refinement needs: free the rest first (one-hour log: ~100 MB an array)
+    del extra, regressors_ref, s_ref, coarse_ref, c_ref, c_dev, f, g, mf, mg, lags, r, n
+    del offsets, score, s_ok, mapped, near, bad_ref
+    prob = _Problem(t_ref, basis, cols, t_dev, s_dev, sel, epoch_device_s, nuisance)
+    del basis
     fit_drift = drift_ppm is None
     x = _refine(prob, coarse, drift0, fit_drift=False, max_drift_ppm=max_drift_ppm)
     weight = 0.0
@@ -542,7 +653,7 @@ def estimate_clock(t_ref: np.ndarray, s_ref: np.ndarray, t_dev: np.ndarray, s_de
     if np.count_nonzero(~inl) and np.count_nonzero(inl) > 10:
         x = _refine(prob, x[0], x[1], fit_drift=fit_drift, max_drift_ppm=max_drift_ppm, mask=inl,
                     prior_weight=weight)
-    pred = prob.predict(x[0], x[1])[inl]
+    pred = prob.predict(x[0], x[1], prob.t_dev[inl])
     y = prob.y[inl]
     params = prob.fit_nuisance(pred, y)
     res = y - prob.apply(pred, params)
@@ -553,6 +664,7 @@ def estimate_clock(t_ref: np.ndarray, s_ref: np.ndarray, t_dev: np.ndarray, s_de
         details["gain"] = [float(v) for v in params[:, 0]]
     else:
         details["rms_m"] = float(np.sqrt((res * res).sum(axis=1).mean()))
+    del pred, y, res, rn
     if corr < min_correlation:
         return fail(f"no consistent match: the best clock explains only {100 * corr ** 2:.0f} % of the "
                     f"{label}'s variance", **details)
@@ -606,10 +718,12 @@ def _data_covariance(prob: _Problem, x: np.ndarray, inl: np.ndarray | None, fit_
     def fun(o, d):
         return prob.residual(o, d, inl)
     r0 = fun(x[0], x[1])
-    cols = [(fun(x[0] + 1e-6, x[1]) - fun(x[0] - 1e-6, x[1])) / 2e-6]
-    if fit_drift:
-        cols.append((fun(x[0], x[1] + 0.1) - fun(x[0], x[1] - 0.1)) / 0.2)
-    J = np.stack(cols, axis=-1)  # (N, C, P)
+    steps = [(1e-6, 0.0), (0.0, 0.1)] if fit_drift else [(1e-6, 0.0)]
+    J = np.empty((*r0.shape, len(steps)))  # (N, C, P), central differences filled in place
+    for p, (do, dd) in enumerate(steps):
+        J[..., p] = fun(x[0] + do, x[1] + dd)
+        J[..., p] -= fun(x[0] - do, x[1] - dd)
+        J[..., p] /= 2.0 * (do + dd)
     t = prob.t_dev if inl is None else prob.t_dev[inl]
     A = np.einsum("ncp,ncq->pq", J, J)
     Ai = np.linalg.inv(A)
@@ -707,35 +821,60 @@ class ReferenceMotion:
     source: str             # "rpd" or "fk"
     frames: dict[str, np.ndarray]  # T_tool_<frame> (4x4), constant
     note: str = ""
+    _tool_speed: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     @property
     def fs(self) -> float:
         return 1.0 / (self.t[1] - self.t[0])
 
+    def origin(self, name: str) -> np.ndarray:
+        """Origin (M, 3) of a tool frame in base."""
+        return self.p_tool + self.R_tool @ self.frames[name][:3, 3]
+
     def frame(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """Origin (M, 3) and rotation (M, 3, 3) of a tool frame in base."""
-        T = self.frames[name]
-        p = self.p_tool + self.R_tool @ T[:3, 3]
-        return p, self.R_tool @ T[:3, :3]
+        return self.origin(name), self.R_tool @ self.frames[name][:3, :3]
+
+    def tool_speed(self) -> tuple[np.ndarray, np.ndarray]:
+        """TCP speed (m/s, 5 Hz low-pass) on the grid and where it is valid; computed once."""
+        if self._tool_speed is None:
+            v, ok = self.lowpassed(self.p_tool, 5.0, derivative=1)
+            self._tool_speed = (_speed(v), ok)
+        return self._tool_speed
 
     def lowpassed(self, y: np.ndarray, cutoff_hz: float, derivative: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """Zero-phase low-pass (of a derivative) on the grid; edges and robot gaps masked."""
         out, _ = lowpass(self.t, y, np.ones(self.t.size, bool), cutoff_hz, derivative=derivative, trim=False)
+        return out, self.filtered_valid(cutoff_hz)
+
+    def filtered_valid(self, cutoff_hz: float) -> np.ndarray:
+        """Where a low-pass at ``cutoff_hz`` is valid: away from the edges and the robot's gaps."""
         edge = int(math.ceil(self.fs / cutoff_hz))
         ok = self.valid.copy()
         if (~ok).any():
             ok &= np.convolve((~self.valid).astype(float), np.ones(2 * edge + 1), mode="same") == 0
         ok[:edge] = False
         ok[-edge:] = False
-        return out, ok
+        return ok
+
+
+POSE_BLOCK = 1 << 16  # robot samples per block when the poses are put on the grid (memory)
 
 
 def reference_motion(robot: pl.DataFrame, kin: RobotKinematics, base_ns: int) -> ReferenceMotion:
-    """The robot table's TCP motion (RPD, else FK of actual_q) on a uniform grid at its median rate."""
+    """The robot table's TCP motion (RPD, else FK of actual_q) on a uniform grid at its median rate.
+
+    Poses are computed and interpolated block by block: the memory is that of the grid's
+    positions and rotations (100 bytes a sample) whatever the recording's length.
+    """
     if "t_ns" not in robot.columns or robot.height < 10:
         raise AlignmentError("the robot stream needs a t_ns column and at least 10 samples", column="t_ns")
-    robot = robot.sort("t_ns").unique(subset="t_ns", keep="first", maintain_order=True)
-    t = (robot["t_ns"].to_numpy().astype(np.int64) - base_ns) * 1e-9
+    t_ns = robot["t_ns"].to_numpy()
+    if not bool(np.all(np.diff(t_ns) > 0)):   # a copy only when it is needed
+        robot = robot.sort("t_ns").unique(subset="t_ns", keep="first", maintain_order=True)
+        t_ns = robot["t_ns"].to_numpy()
+    t = (t_ns.astype(np.int64) - base_ns) * 1e-9
+    del t_ns
     rpd_cols = [f"actual_TCP_pose_{i}" for i in range(6)]
     q_cols = [f"actual_q_{i}" for i in range(6)]
     note = ""
@@ -748,47 +887,78 @@ def reference_motion(robot: pl.DataFrame, kin: RobotKinematics, base_ns: int) ->
             frames[name] = inv0 @ kin.pose(q0, name)
     frames["tool"] = np.eye(4)
     has_q = all(c in robot.columns for c in q_cols)
+
+    def finite_rows(cols: list[str]) -> np.ndarray:
+        return robot.select(pl.all_horizontal([pl.col(c).cast(pl.Float64).is_finite().fill_null(False)
+                                               for c in cols])).to_series().to_numpy()
+
+    def rows(cols: list[str], index: np.ndarray | slice) -> np.ndarray:
+        part = robot.slice(index.start, index.stop - index.start) if isinstance(index, slice) else robot[index]
+        return part.select(cols).to_numpy().astype(float)
+
+    correction = None
     if all(c in robot.columns for c in rpd_cols) and robot.select(
             pl.any_horizontal([pl.col(c).is_null() for c in rpd_cols]).sum()).item() < robot.height:
-        pose = robot.select(rpd_cols).to_numpy().astype(float)
-        ok = np.all(np.isfinite(pose), axis=1)
-        t, pose = t[ok], pose[ok]
-        p, R = pose[:, :3], Rotation.from_rotvec(pose[:, 3:]).as_matrix()
+        ok = finite_rows(rpd_cols)
         source = "rpd"
-        if has_q:
-            # Does the controller's TCP match the tool's? (labs often leave it at the flange.)
-            q = robot.select(q_cols).to_numpy().astype(float)[ok]
-            pick = np.linspace(0, len(q) - 1, min(20, len(q))).astype(int)
-            T_fk = kin.poses(q[pick], "tool")
-            T_rpd = np.zeros_like(T_fk)
-            T_rpd[:, :3, :3], T_rpd[:, :3, 3], T_rpd[:, 3, 3] = R[pick], p[pick], 1.0
-            rel = np.linalg.inv(T_rpd) @ T_fk
-            d = np.median(rel[:, :3, 3], axis=0)
-            ang = np.median(Rotation.from_matrix(rel[:, :3, :3]).magnitude())
-            if np.linalg.norm(d) > 0.01 or ang > np.deg2rad(3.0):
-                Rm = Rotation.from_matrix(rel[:, :3, :3]).mean().as_matrix()
+
+        def poses(index):     # (p, R) of the valid rows ``index``
+            pose = rows(rpd_cols, index)
+            p, R = pose[:, :3], Rotation.from_rotvec(pose[:, 3:]).as_matrix()
+            if correction is not None:
+                d, Rm = correction
                 p = p + R @ d
                 R = R @ Rm
-                note = (f"actual_TCP_pose is not the tool's TCP (it is {1e3 * np.linalg.norm(d):.1f} mm, "
-                        f"{np.rad2deg(ang):.1f} deg away); corrected with FK")
+            return p, R
     elif has_q:
-        q = robot.select(q_cols).to_numpy().astype(float)
-        ok = np.all(np.isfinite(q), axis=1)
-        t, q = t[ok], q[ok]
-        T = kin.poses(q, "tool")
-        p, R = T[:, :3, 3], T[:, :3, :3]
+        ok = finite_rows(q_cols)
         source = "fk"
+
+        def poses(index):
+            T = kin.poses(rows(q_cols, index), "tool")
+            return T[:, :3, 3], T[:, :3, :3]
     else:
         raise AlignmentError("the robot stream has neither actual_TCP_pose_0..5 nor actual_q_0..5",
                              column="actual_q_0")
+    valid_rows = None if ok.all() else np.flatnonzero(ok)
+    t = t[ok]
     if t.size < 10:
         raise AlignmentError("the robot stream has fewer than 10 valid poses", column="actual_q_0")
+
+    def valid_poses(a: int, b: int):   # the valid rows a..b-1 (indices among the valid ones)
+        return poses(slice(a, b) if valid_rows is None else valid_rows[a:b])
+
+    if source == "rpd" and has_q:
+        # Does the controller's TCP match the tool's? (labs often leave it at the flange.)
+        pick = np.linspace(0, t.size - 1, min(20, t.size)).astype(int)
+        at = pick if valid_rows is None else valid_rows[pick]
+        p, R = poses(at)
+        T_fk = kin.poses(rows(q_cols, at), "tool")
+        T_rpd = np.zeros_like(T_fk)
+        T_rpd[:, :3, :3], T_rpd[:, :3, 3], T_rpd[:, 3, 3] = R, p, 1.0
+        rel = np.linalg.inv(T_rpd) @ T_fk
+        d = np.median(rel[:, :3, 3], axis=0)
+        ang = np.median(Rotation.from_matrix(rel[:, :3, :3]).magnitude())
+        if np.linalg.norm(d) > 0.01 or ang > np.deg2rad(3.0):
+            correction = (d, Rotation.from_matrix(rel[:, :3, :3]).mean().as_matrix())
+            note = (f"actual_TCP_pose is not the tool's TCP (it is {1e3 * np.linalg.norm(d):.1f} mm, "
+                    f"{np.rad2deg(ang):.1f} deg away); corrected with FK")
     period = median_period(t)
     grid = t[0] + period * np.arange(int(np.floor((t[-1] - t[0]) / period)) + 1)
     # small RTDE drop-outs (a few packets) are bridged for the prediction; long gaps are masked
     cov, _ = coverage(t, grid, max(GAP_FACTOR * period, 0.02))
-    pg = np.column_stack([np.interp(grid, t, p[:, i]) for i in range(3)])
-    Rg = np.stack([np.interp(grid, t, R[:, i, j]) for i in range(3) for j in range(3)], axis=1).reshape(-1, 3, 3)
+    pg = np.empty((grid.size, 3))
+    Rg = np.empty((grid.size, 3, 3))
+    for g0 in range(0, grid.size, POSE_BLOCK):
+        g = grid[g0:g0 + POSE_BLOCK]
+        # the samples around this piece of the grid (np.interp picks the same pair of samples)
+        a = max(int(np.searchsorted(t, g[0], side="right")) - 2, 0)
+        b = min(int(np.searchsorted(t, g[-1], side="left")) + 2, t.size)
+        p, R = valid_poses(a, b)
+        for i in range(3):
+            pg[g0:g0 + g.size, i] = np.interp(g, t[a:b], p[:, i])
+            for j in range(3):
+                Rg[g0:g0 + g.size, i, j] = np.interp(g, t[a:b], R[:, i, j])
     return ReferenceMotion(grid, pg, Rg, cov, base_ns, source, frames, note)
 
 
@@ -797,7 +967,7 @@ def _speed(v: np.ndarray) -> np.ndarray:
 
 
 def _signals_tracker(ref: ReferenceMotion, df: pl.DataFrame, cfg: TimingConfig, t_dev: np.ndarray):
-    p_smr, _ = ref.frame("smr")
+    p_smr = ref.origin("smr")
     v_ref, ok_ref = ref.lowpassed(p_smr, cfg.speed_lowpass_hz, derivative=1)
     y = df.select(["x", "y", "z"]).fill_null(np.nan).to_numpy().astype(float)
     valid = np.all(np.isfinite(y), axis=1)
@@ -811,6 +981,11 @@ def _signals_tracker(ref: ReferenceMotion, df: pl.DataFrame, cfg: TimingConfig, 
 
 def _signals_optical(ref: ReferenceMotion, df: pl.DataFrame, cfg: TimingConfig, t_dev: np.ndarray,
                      kin: RobotKinematics):
+    """Optical velocity along each sensor's axis vs the RPD velocity of os_k, with the gain model.
+
+    On the paper's runs the estimate is efficient: its spread is within ~15 % of the
+    Cramér-Rao bound of this model (docs/timing.md, tests/test_timing_optical_bound.py).
+    """
     ks = sorted(int(m.group(1)) for c in df.columns if (m := re.match(r"^(?:velocity|distance)_(\d+)$", c)))
     ks = sorted(set(ks))
     if not ks:
@@ -823,26 +998,17 @@ def _signals_optical(ref: ReferenceMotion, df: pl.DataFrame, cfg: TimingConfig, 
                                  f"describes {len(names)} optical sensors", column=f"velocity_{k}")
         p, R = ref.frame(names[k - 1])
         v, ok_r = ref.lowpassed(p, cfg.optical_lowpass_hz, derivative=1)
-        # the sensor sees the sheet's surface move in the sheet's plane: motion along the
-        # normal does not move the speckle, so project the velocity onto the plane first
-        v = v - np.outer(v @ SHEET_NORMAL, SHEET_NORMAL)
-        v_a = (v * R[:, :, 0]).sum(axis=1)  # in-plane velocity along the sensor's x (measuring) axis
+        # in-plane velocity along the sensor's x (measuring) axis and the gain model's terms,
+        # shared with the Cramér-Rao bound (clock_bounds.optical_regressors documents them):
+        # the gain falls with the speed across the axis and below the rated speed, and a
+        # misaligned axis sees some of the motion across it (on a circle that term and a clock
+        # offset look alike, so only the non-circular parts separate them)
+        v_a, terms = optical_regressors(v, R[:, :, 0], rated_speed_m_s=cfg.optical_rated_speed_m_s,
+                                        crosstalk=cfg.optical_crosstalk, normal=SHEET_NORMAL)
         cols_ref.append(v_a)
         oks.append(ok_r)
         if cfg.optical_gain_model == "motion":
-            # in-plane speed across the axis scales the gain down, and below the rated speed
-            # the gain drops (the datasheet range starts there)
-            across = np.cross(SHEET_NORMAL, R[:, :, 0])
-            across /= np.maximum(np.linalg.norm(across, axis=1, keepdims=True), 1e-12)
-            v_c = (v * across).sum(axis=1)
-            slow = np.clip(1.0 - np.abs(v_a) / cfg.optical_rated_speed_m_s, 0.0, None)
-            v_t = np.sqrt(np.clip(_speed(v) ** 2 - v_a ** 2, 0.0, None))  # in-plane speed off the axis
-            terms = [v_a * v_t, v_a * slow]
-            if cfg.optical_crosstalk:
-                # a misaligned axis sees some of the motion across it; on a circle this term
-                # and a clock offset look alike, so only the non-circular parts separate them
-                terms.append(v_c)
-            extra.append(np.column_stack(terms))
+            extra.append(terms)
         if f"distance_{k}" in df.columns:  # differentiate ourselves: central, no half-sample shift
             d = df[f"distance_{k}"].fill_null(np.nan).to_numpy().astype(float)
             vd, okd = lowpass(t_dev, d, np.isfinite(d), cfg.optical_lowpass_hz, derivative=1)
@@ -859,27 +1025,77 @@ def _signals_optical(ref: ReferenceMotion, df: pl.DataFrame, cfg: TimingConfig, 
                 dev_motion=float(np.max(np.abs(s_dev[valid]), initial=0.0)), sensors=ks)
 
 
+IMU_ACC = ("acc_x", "acc_y", "acc_z")
+IMU_GYR = ("gyr_x", "gyr_y", "gyr_z")
+IMU_ORIENTATION = {"quat": ("quat_w", "quat_x", "quat_y", "quat_z"),
+                   "mat": tuple(f"mat_{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)),
+                   "euler": ("euler_roll", "euler_pitch", "euler_yaw")}
+
+
+def _usable(df: pl.DataFrame, cols: tuple[str, ...]) -> bool:
+    """All of ``cols`` present, with a row where every one of them is finite (an exported but
+    empty group does not count; too few samples are reported as such later)."""
+    if not all(c in df.columns for c in cols):
+        return False
+    ok = pl.all_horizontal([pl.col(c).cast(pl.Float64).is_finite().fill_null(False) for c in cols])
+    return bool(df.select(ok.any()).item())
+
+
 def _signals_imu(ref: ReferenceMotion, df: pl.DataFrame, cfg: TimingConfig, t_dev: np.ndarray):
+    """The IMU's signals, from what it has: specific force (acc_x..z); else angular rate
+    (gyr_x..z); else the angular speed of its orientation (quat_*, mat_*, euler_*). None when
+    it has none of these."""
+    if _usable(df, IMU_ACC):
+        return _signals_imu_acc(ref, df, cfg, t_dev)
+    if _usable(df, IMU_GYR):
+        return _signals_imu_gyro(ref, df, cfg, t_dev)
+    for kind, cols in IMU_ORIENTATION.items():
+        if _usable(df, cols):
+            return _signals_imu_orientation(ref, df, cfg, t_dev, kind)
+    return None
+
+
+def _interval_mean(ref: ReferenceMotion, f: np.ndarray, ok: np.ndarray, period: float, mode: str
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Each IMU sample is the mean over one sample interval (strapdown integration): a boxcar
+    of ``period`` s on the reference, centred on the stamp or ending at it."""
+    if mode == "none" or period <= 0:
+        return f, ok
+    lo, hi = (-0.5 * period, 0.5 * period) if mode == "centred" else (-period, 0.0)
+    t_hi, t_lo = ref.t + hi, ref.t + lo
+    out = np.empty_like(f)
+    F = np.zeros(f.shape[0])
+    for c in range(f.shape[1]):   # the running integral, one axis at a time (memory)
+        F[1:] = np.cumsum(0.5 * (f[1:, c] + f[:-1, c])) / ref.fs
+        out[:, c] = (np.interp(t_hi, ref.t, F) - np.interp(t_lo, ref.t, F)) / period
+    return out, ok & (t_lo >= ref.t[0]) & (t_hi <= ref.t[-1])
+
+
+def _max_turn(R: np.ndarray, ok: np.ndarray) -> float | None:
+    """Largest rotation (rad) of the valid R from the middle valid one; None if none is valid."""
+    idx = np.flatnonzero(ok)
+    if not idx.size:
+        return None
+    mid = Rotation.from_matrix(R[idx[idx.size // 2]])
+    return max(float(np.max((Rotation.from_matrix(R[idx[a:a + POSE_BLOCK]]).inv() * mid).magnitude()))
+               for a in range(0, idx.size, POSE_BLOCK))
+
+
+def _signals_imu_acc(ref: ReferenceMotion, df: pl.DataFrame, cfg: TimingConfig, t_dev: np.ndarray):
     p, R = ref.frame("imu")
     a, ok_r = ref.lowpassed(p, cfg.imu_lowpass_hz, derivative=2)
+    del p
     f_ref = np.einsum("nji,nj->ni", R, a - GRAVITY)  # R^T (a - g): specific force in the imu frame
-    period = median_period(t_dev)
-    if cfg.imu_interval != "none" and period > 0:
-        # each sample is the mean over one sample interval (strapdown integration): a boxcar
-        # on the reference, centred on the stamp or ending at it
-        lo, hi = (-0.5 * period, 0.5 * period) if cfg.imu_interval == "centred" else (-period, 0.0)
-        F = np.vstack([np.zeros((1, 3)), np.cumsum(0.5 * (f_ref[1:] + f_ref[:-1]), axis=0) / ref.fs])
-        f_ref = np.column_stack([(np.interp(ref.t + hi, ref.t, F[:, c]) - np.interp(ref.t + lo, ref.t, F[:, c]))
-                                 for c in range(3)]) / period
-        ok_r = ok_r & (ref.t + lo >= ref.t[0]) & (ref.t + hi <= ref.t[-1])
+    del a
+    f_ref, ok_r = _interval_mean(ref, f_ref, ok_r, median_period(t_dev), cfg.imu_interval)
     extra = None
-    turn = (Rotation.from_matrix(R[ok_r]).inv() * Rotation.from_matrix(R[ok_r][len(R[ok_r]) // 2])
-            if ok_r.any() else None)   # no valid reference sample (a robot log shorter than the filter)
-    if turn is not None and float(np.max(turn.magnitude())) > cfg.imu_turn_rad:
+    turn = _max_turn(R, ok_r)   # None: no valid reference sample (a robot log shorter than the filter)
+    del R
+    if turn is not None and turn > cfg.imu_turn_rad:
         # the unit turns: a mounting misalignment mixes gravity between the axes, so every
         # axis is fitted as a linear combination of all three (a full 3x3 map plus bias)
         extra = np.stack([f_ref[:, [1, 2]], f_ref[:, [0, 2]], f_ref[:, [0, 1]]], axis=1)
-    y = df.select(["acc_x", "acc_y", "acc_z"]).fill_null(np.nan).to_numpy().astype(float)
+    y = df.select(list(IMU_ACC)).fill_null(np.nan).to_numpy().astype(float)
     fd, okd = lowpass(t_dev, y, np.all(np.isfinite(y), axis=1), cfg.imu_lowpass_hz)
     s_dev = np.where(okd[:, None], fd, np.nan)
     valid = okd.copy()
@@ -887,6 +1103,103 @@ def _signals_imu(ref: ReferenceMotion, df: pl.DataFrame, cfg: TimingConfig, t_de
     return dict(s_ref=f_ref, valid_ref=ok_r, s_dev=s_dev, valid_dev=valid, nuisance="gain", signed=False,
                 regressors_ref=extra,
                 label="imu specific force", dev_motion=var)
+
+
+def _tool_body_rate(ref: ReferenceMotion, cutoff_hz: float | None) -> np.ndarray:
+    """Angular velocity (M, 3) rad/s of the tool in its own frame, vee(R^T dR/dt), with dR/dt
+    by central differences (``cutoff_hz`` None) or low-passed as ``ReferenceMotion.lowpassed``."""
+    R = ref.R_tool
+    W = np.zeros((R.shape[0], 3))
+    # vee of the skew part of R^T dR/dt: w_x = (W_zy - W_yz) / 2, w_y = (W_xz - W_zx) / 2, ...
+    pairs = {0: (2, 1), 1: (0, 2), 2: (1, 0)}
+    for i in range(3):
+        for j in range(3):
+            if cutoff_hz is None:
+                dRij = np.gradient(R[:, i, j], ref.t)
+            else:
+                dRij, _ = ref.lowpassed(R[:, i, j], cutoff_hz, derivative=1)
+            for c, (k, l) in pairs.items():   # (R^T dR)_kl = sum_i R_ik dR_il
+                if j == l:
+                    W[:, c] += 0.5 * R[:, i, k] * dRij
+                elif j == k:
+                    W[:, c] -= 0.5 * R[:, i, l] * dRij
+    return W
+
+
+def _rate_threshold(cfg: TimingConfig, what: str) -> dict[str, Any]:
+    return dict(dev_threshold=(cfg.min_rate_rad_s, 1.0, "rad/s", what), motion="rotation")
+
+
+def _signals_imu_gyro(ref: ReferenceMotion, df: pl.DataFrame, cfg: TimingConfig, t_dev: np.ndarray):
+    """Angular rate in the imu frame (gyr_x..z) vs the robot's: R_imu^T w (rad/s). Fitted with a
+    rotation and an offset (a mounting misalignment and the gyro bias), like the tracker."""
+    R_m = ref.frames["imu"][:3, :3]
+    w_ref = _tool_body_rate(ref, cfg.imu_lowpass_hz) @ R_m      # R_m^T w_tool, row by row
+    ok_r = ref.filtered_valid(cfg.imu_lowpass_hz)
+    w_ref, ok_r = _interval_mean(ref, w_ref, ok_r, median_period(t_dev), cfg.imu_interval)
+    rate_ref, ok_rate = _tool_rate_magnitude(ref, cfg)
+    y = df.select(list(IMU_GYR)).fill_null(np.nan).to_numpy().astype(float)
+    fd, okd = lowpass(t_dev, y, np.all(np.isfinite(y), axis=1), cfg.imu_lowpass_hz)
+    s_dev = np.where(okd[:, None], fd, np.nan)
+    dev = s_dev[okd]
+    var = float(np.max(_speed(dev - np.median(dev, axis=0)), initial=0.0)) if okd.any() else 0.0
+    return dict(s_ref=w_ref, valid_ref=ok_r, s_dev=s_dev, valid_dev=okd,
+                coarse_ref=_speed(w_ref), coarse_dev=np.where(okd, _speed(np.nan_to_num(s_dev)), np.nan),
+                nuisance="rigid", signed=True, label="imu angular rate (gyr_x..z)", dev_motion=var,
+                ref_rate=(rate_ref, ok_rate), residual_unit="rad_s",
+                **_rate_threshold(cfg, "angular rate varies by"))
+
+
+def _tool_rate_magnitude(ref: ReferenceMotion, cfg: TimingConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Angular speed (rad/s) of the tool (of every frame on it), low-passed, and where valid."""
+    return ref.lowpassed(_speed(_tool_body_rate(ref, None)), cfg.imu_lowpass_hz)
+
+
+def _orientations(df: pl.DataFrame, kind: str) -> tuple[Rotation, np.ndarray]:
+    """The IMU's orientations (a Rotation per valid row) and which rows are valid."""
+    x = df.select(list(IMU_ORIENTATION[kind])).fill_null(np.nan).to_numpy().astype(float)
+    ok = np.all(np.isfinite(x), axis=1)
+    if kind == "quat":
+        x = x[:, [1, 2, 3, 0]]                     # scalar first (Xsens) -> scipy's scalar last
+        ok &= np.linalg.norm(np.nan_to_num(x), axis=1) > 0.5
+        return Rotation.from_quat(x[ok]), ok
+    if kind == "mat":                              # mat_ij: row i, column j
+        M = x.reshape(-1, 3, 3)
+        ok &= np.abs(np.linalg.det(np.nan_to_num(M))) > 0.5
+        return Rotation.from_matrix(M[ok]), ok
+    # Xsens Euler angles: roll about x, pitch about y, yaw about z; R = Rz(yaw) Ry(pitch) Rx(roll)
+    return Rotation.from_euler("ZYX", x[ok][:, ::-1]), ok
+
+
+def _orientation_rate(t: np.ndarray, rot: Rotation, ok: np.ndarray) -> np.ndarray:
+    """Angular speed (rad/s) at each valid sample from its two neighbours' orientations
+    (central: no half-sample shift); NaN at the ends of gap-free runs and where invalid.
+    The rotation between the neighbours has the same angle whether the orientations map the
+    sensor to the world or the world to the sensor, so no convention has to be assumed."""
+    rate = np.full(t.size, np.nan)
+    idx, tv, _, segs = _segments(t, ok)
+    pos = np.cumsum(ok) - 1                         # row -> index in ``rot``
+    for a, b in segs:
+        if b - a < 3:
+            continue
+        r = rot[pos[idx[a:b]]]
+        rate[idx[a + 1:b - 1]] = (r[:-2].inv() * r[2:]).magnitude() / (tv[a + 2:b] - tv[a:b - 2])
+    return rate
+
+
+def _signals_imu_orientation(ref: ReferenceMotion, df: pl.DataFrame, cfg: TimingConfig, t_dev: np.ndarray,
+                             kind: str):
+    """Angular speed from the IMU's orientation vs the robot tool's angular speed (rad/s; a
+    norm, so independent of how the IMU is mounted and of its world frame), gain and bias."""
+    rate_ref, ok_r = _tool_rate_magnitude(ref, cfg)
+    rot, ok = _orientations(df, kind)
+    rate = _orientation_rate(t_dev, rot, ok)
+    fd, okd = lowpass(t_dev, rate, np.isfinite(rate), cfg.imu_lowpass_hz)
+    s_dev = np.where(okd, fd, np.nan)
+    var = float(np.max(s_dev[okd]) - np.median(s_dev[okd])) if okd.any() else 0.0
+    return dict(s_ref=rate_ref, valid_ref=ok_r, s_dev=s_dev, valid_dev=okd, nuisance="gain", signed=True,
+                label=f"imu angular speed from orientation ({kind}_*)",
+                dev_motion=var, ref_rate=(rate_ref, ok_r), **_rate_threshold(cfg, "angular speed varies by"))
 
 
 # --- composition over the streams/ tables ------------------------------------------------------
@@ -971,18 +1284,34 @@ def estimate_stream(stream: str, df: pl.DataFrame, ref: ReferenceMotion, kin: Ro
     else:
         raise AlignmentError(f"no method to align stream '{stream}'; streams that can be aligned: "
                              f"{', '.join(DEVICE_STREAMS)}")
+    if sig is None:
+        return fail(f"the {stream} stream has no acceleration (acc_x..z), angular rate (gyr_x..z) or "
+                    "orientation (quat_*, mat_*, euler_*) to compare with the robot's motion", "none")
     label = sig["label"]
     if t_dev.size < 10:
         return fail(f"the {stream} stream has {t_dev.size} samples", f"xcorr {label}")
-    v_tool, ok_tool = ref.lowpassed(ref.p_tool, 5.0, derivative=1)
-    speed = _speed(v_tool)
+    rotation = sig.get("motion") == "rotation"
+    if rotation:   # an IMU without acceleration: the robot must turn it
+        speed, ok_tool = sig["ref_rate"]
+
+        def still(during: str, vmax: float) -> str:
+            return (f"no rotation: the robot never turns the {stream} faster than {cfg.min_rate_rad_s:g} rad/s "
+                    f"during {during} (max {vmax:.3g} rad/s); without acceleration the {stream} is aligned "
+                    "from its rotation")
+        min_motion = cfg.min_rate_rad_s
+    else:
+        speed, ok_tool = ref.tool_speed()
+
+        def still(during: str, vmax: float) -> str:
+            return (f"no motion: RPD speed never exceeds {1e3 * cfg.min_speed_m_s:g} mm/s during {during} "
+                    f"(max {1e3 * vmax:.2f} mm/s)")
+        min_motion = cfg.min_speed_m_s
     vmax = float(np.max(speed[ok_tool], initial=0.0))
-    if vmax < cfg.min_speed_m_s:
-        return fail(f"no motion: RPD speed never exceeds {1e3 * cfg.min_speed_m_s:g} mm/s during the robot "
-                    f"recording (max {1e3 * vmax:.2f} mm/s)", f"xcorr {label}")
-    threshold, unit, what = (cfg.min_acc_m_s2, "m/s^2", "specific force varies by") if stream == "imu" else (
-        cfg.min_speed_m_s, "mm/s", "speed reaches")
-    scale = 1.0 if stream == "imu" else 1e3
+    if vmax < min_motion:
+        return fail(still("the robot recording", vmax), f"xcorr {label}")
+    threshold, scale, unit, what = sig.get("dev_threshold") or (
+        (cfg.min_acc_m_s2, 1.0, "m/s^2", "specific force varies by") if stream == "imu" else
+        (cfg.min_speed_m_s, 1e3, "mm/s", "speed reaches"))
     if sig["dev_motion"] < threshold:
         return fail(f"no motion seen by the {stream}: its {what} at most {scale * sig['dev_motion']:.3g} {unit} "
                     f"(threshold {scale * threshold:g} {unit})", f"xcorr {label}")
@@ -993,17 +1322,19 @@ def estimate_stream(stream: str, df: pl.DataFrame, ref: ReferenceMotion, kin: Ro
         details["search_range_s"] = None
         details["note"] = (f"the {stream} clock is more than {cfg.max_offset_s:g} s from the robot's: "
                            "searched every offset with enough overlap")
-    est = estimate_clock(ref.t, sig["s_ref"], t_dev, sig["s_dev"], max_offset_s=max_off,
-                         valid_ref=sig["valid_ref"], valid_dev=sig["valid_dev"],
-                         coarse_ref=sig.get("coarse_ref"), coarse_dev=sig.get("coarse_dev"),
-                         regressors_ref=sig.get("regressors_ref"),
-                         nuisance=sig["nuisance"], signed=sig["signed"],
-                         drift_ppm=drift_ppm if drift_ppm is not None else (None if cfg.estimate_drift else 0.0),
-                         max_drift_ppm=cfg.max_drift_ppm, drift_prior_ppm=cfg.drift_prior_ppm,
-                         coarse_rate_hz=cfg.coarse_rate_hz,
-                         min_overlap_s=cfg.min_overlap_s, min_correlation=cfg.min_correlation,
-                         epoch_device_s=epoch_rel, label=label)
+    # the arrays are handed over in a dict the fit empties, so that it can free them (memory)
+    arrays = {k: sig.pop(k, None) for k in ("s_ref", "s_dev", "coarse_ref", "coarse_dev", "regressors_ref")}
+    est = _estimate_clock(ref.t, t_dev, arrays, max_offset_s=max_off,
+                          valid_ref=sig["valid_ref"], valid_dev=sig["valid_dev"],
+                          nuisance=sig["nuisance"], signed=sig["signed"],
+                          drift_ppm=drift_ppm if drift_ppm is not None else (None if cfg.estimate_drift else 0.0),
+                          max_drift_ppm=cfg.max_drift_ppm, drift_prior_ppm=cfg.drift_prior_ppm,
+                          coarse_rate_hz=cfg.coarse_rate_hz,
+                          min_overlap_s=cfg.min_overlap_s, min_correlation=cfg.min_correlation,
+                          epoch_device_s=epoch_rel, label=label)
     est.details = {**details, **est.details, "reference_source": ref.source}
+    if "rms_m" in est.details and sig.get("residual_unit"):   # a rigid fit of something else than positions
+        est.details[f"rms_{sig['residual_unit']}"] = est.details.pop("rms_m")
     if ref.note:
         est.details["reference_note"] = ref.note
     if stream == "optical" and "gain" in est.details:
@@ -1016,9 +1347,8 @@ def estimate_stream(stream: str, df: pl.DataFrame, ref: ReferenceMotion, kin: Ro
         hi = t_dev.max() + est.offset_s
         inside = ok_tool & (ref.t >= lo) & (ref.t <= hi)
         vin = float(np.max(speed[inside], initial=0.0))
-        if vin < cfg.min_speed_m_s:
-            return fail(f"no motion: RPD speed never exceeds {1e3 * cfg.min_speed_m_s:g} mm/s during the overlap "
-                        f"with the {stream} recording (max {1e3 * vin:.2f} mm/s)", est.method, **est.details)
+        if vin < min_motion:
+            return fail(still(f"the overlap with the {stream} recording", vin), est.method, **est.details)
     return est
 
 
@@ -1090,6 +1420,8 @@ def _align_streams(streams: dict[str, pl.DataFrame], kin: RobotKinematics, *, ma
         if est.ok:
             t_ref_ns = map_times_ns(df["t_ns"].to_numpy(), est.offset_s, est.drift_ppm or 0.0, est.epoch_device_s)
             aligned[name] = _with_times(df, t_ref_ns)
+        del est
+        release_free_memory()   # the fit's arrays, before the next stream's (docs/timing.md, "Memory")
     return aligned, timing
 
 
@@ -1097,4 +1429,7 @@ def _with_times(df: pl.DataFrame, t_ref_ns: np.ndarray) -> pl.DataFrame:
     out = df.with_columns(pl.col("t_ns").alias("t_device_ns"),
                           pl.Series("t_ns", np.asarray(t_ref_ns, dtype=np.int64), dtype=pl.Int64))
     rest = [c for c in out.columns if c not in ("t_ns", "t_device_ns")]
-    return out.select(["t_ns", "t_device_ns", *rest]).sort("t_ns")
+    out = out.select(["t_ns", "t_device_ns", *rest])
+    t = np.asarray(t_ref_ns)
+    # sorting copies every column: only when needed (ties keep polars' order, as before)
+    return out if bool(np.all(t[1:] > t[:-1])) else out.sort("t_ns")

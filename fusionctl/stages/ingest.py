@@ -8,8 +8,9 @@ temporary folders that replace ``streams/``, ``aligned/`` and ``timing.json`` on
 of it succeeded: a failure leaves the run directory as it was.
 
 Memory stays bounded for long recordings: the robot log is streamed from CSV to Parquet, the
-clock estimation sees only the robot columns it uses, and the views are resampled a few
-robot columns at a time.
+clock estimation sees only the robot columns it uses, the views are resampled a few robot
+columns at a time, and freed heap memory is returned to the OS between these steps (one
+hour at 500 Hz: 1.7 GB peak, docs/timing.md "Memory").
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fusionctl.config import config_hash, key_line
+from fusionctl.core.memory import release_free_memory
 from fusionctl.errors import AlignmentError, ConfigError, DataError, unknown_choice
 from fusionctl.io import detect, schemas
 from fusionctl.io.atomic import atomic_dir, atomic_path
@@ -297,6 +299,7 @@ def _align_and_write(rd: RunDir, info: RunInfo, kin, tables: dict[str, pl.DataFr
     say(f"aligning clocks ({', '.join(sorted(tables))})")
     aligned, timing = align_streams(tables, kin, manual=info.timing)
     tables.clear()                # the device-clock copies are not needed any more (memory)
+    release_free_memory()         # and what the clock fits freed (fusionctl.core.memory)
     result.timing = timing
     robot = aligned.pop("robot")  # the robot columns the alignment used; the rest stay on disk
     small = aligned
@@ -310,6 +313,7 @@ def _align_and_write(rd: RunDir, info: RunInfo, kin, tables: dict[str, pl.DataFr
         "config_hash": config_hash({"timing": info.timing})})
     result.aligned["robot"] = rd.aligned_stream("robot")
     del robot
+    release_free_memory()
     for rate in rates:
         path = adir / f"{view_name(rate)}.parquet"
         say(f"resampling at {rate:g} Hz")
@@ -403,6 +407,7 @@ def _write_view(robot_path: Path, others: dict[str, pl.DataFrame], rate: float, 
                                compression="none", write_statistics=False)
                 columns += [c for c in keep if c != "t_ns"]
                 del frame, view
+                release_free_memory()
         ordered = ["t_ns"]
         for stream in order:        # each stream's columns in order, then its gap flag
             ordered += [c for c in columns if c.startswith(f"{stream}.") and c != f"{stream}.gap"]
