@@ -6,10 +6,9 @@ so batch jobs and pipes see nothing but the final output.
 
 from __future__ import annotations
 
+import sys
 import time
 from typing import TextIO
-
-import click
 
 from fusionctl.campaign.graph import FINISHED, Node, NodeState
 
@@ -34,7 +33,7 @@ class Progress:
 
     @classmethod
     def for_stderr(cls) -> Progress | None:
-        err = click.get_text_stream("stderr")
+        err = sys.stderr
         return cls(err) if err.isatty() else None
 
     def start(self, phase: str, nodes: list[Node]) -> None:

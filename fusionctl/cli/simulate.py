@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 
 import click
@@ -56,7 +57,7 @@ def command(pipeline, out, path, feed, reps, robot, seed, only, sets, overwrite,
     def report(name: str, done: int, total: int) -> None:
         click.echo(f"simulated {name} ({done}/{total})", err=True)
 
-    quiet = not click.get_text_stream("stderr").isatty()   # progress only for a person watching
+    quiet = not sys.stderr.isatty()   # progress only for a person watching
     runs = simulate_campaign(spec, out, seed=seed if pipeline is not None else None, only=only,
                              overwrite=overwrite, jobs=jobs, progress=None if quiet else report)
     for run in runs:
