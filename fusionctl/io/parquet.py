@@ -88,11 +88,17 @@ def sink_table(lf: pl.LazyFrame, path: str | Path, *, schema: str | None = None,
         if check is not None:
             check(tmp)
         if spec is not None:
-            try:
-                schemas.validate_parquet(tmp, spec.name)
-            except DataError as exc:  # name the final file, not the temporary one
-                raise type(exc)(exc.message, file=path, line=exc.line, column=exc.column,
-                                time_s=exc.time_s) from None
+            _validate_as(tmp, spec.name, path)
+
+
+def _validate_as(tmp: Path, schema: str, path: str | Path) -> None:
+    """Check the written temporary ``tmp`` against ``schema``; errors name the final ``path``."""
+    from fusionctl.io import schemas
+
+    try:
+        schemas.validate_parquet(tmp, schema)
+    except DataError as exc:
+        raise type(exc)(exc.message, file=path, line=exc.line, column=exc.column, time_s=exc.time_s) from None
 
 
 def write_batches(batches: Iterable[pa.Table], path: str | Path, *, schema: str | None = None,
@@ -120,11 +126,7 @@ def write_batches(batches: Iterable[pa.Table], path: str | Path, *, schema: str 
             for batch in it:
                 writer.write_table(batch.replace_schema_metadata(arrow_schema.metadata))
         if spec is not None:
-            try:
-                schemas.validate_parquet(tmp, spec.name)
-            except DataError as exc:  # name the final file, not the temporary one
-                raise type(exc)(exc.message, file=path, line=exc.line, column=exc.column,
-                                time_s=exc.time_s) from None
+            _validate_as(tmp, spec.name, path)
 
 
 def read_table(path: str | Path, *, schema: str | None = None,
