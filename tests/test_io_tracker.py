@@ -124,3 +124,12 @@ def test_a_time_beyond_int64_nanoseconds_names_its_line(tmp_path):
     with pytest.raises(DataError) as exc:
         tracker.read(_timed(tmp_path / "t.csv", rows))
     assert exc.value.line == 4 + 4 and exc.value.column == "Time [s]" and "out of range" in exc.value.message
+
+
+@pytest.mark.parametrize("rate", [0.0, -490.0, float("nan"), 1e12])
+def test_an_impossible_rate_for_a_point_export_is_a_config_error(tmp_path, rate):
+    f = tmp_path / "points.txt"
+    f.write_text("P1  1000.0  2000.0  300.0\nP2  1000.5  2000.0  300.0\n")
+    with pytest.raises(ConfigError) as exc:
+        tracker.read(f, {"rate_hz": rate}, format="tracker-points")
+    assert exc.value.key == "devices.tracker.options.rate_hz"

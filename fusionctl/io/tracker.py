@@ -122,6 +122,9 @@ def read(path: str | Path, options: dict[str, Any] | None = None, *, format: str
     if not tcol and opts.rate_hz is None:
         raise ConfigError("the export has no time column: set [devices.tracker.options] rate_hz "
                           "(or time_column)", file=path, key="devices.tracker.options.rate_hz")
+    if opts.rate_hz is not None and not 1e-3 <= opts.rate_hz <= MAX_RATE_HZ:
+        raise ConfigError(f"must lie in [0.001, {MAX_RATE_HZ:g}] Hz, got {opts.rate_hz!r}", file=path,
+                          key="devices.tracker.options.rate_hz")
     declared = {_unit_of(c) for c in xyz} - {""}
     if len(declared) > 1:
         raise DataError(f"x, y, z columns declare different units ({', '.join(sorted(declared))})", **where)
