@@ -242,8 +242,8 @@ MAX_COMPLIANCE = 1e-3   # rad/N m: a joint softer than 1000 N m/rad would not ho
 
 
 def _solve(model: CalibrationModel, x0: np.ndarray, idx: list[int], y: np.ndarray, sw: np.ndarray,
-           robot: RobotSpec, tool: Tool, fit_compliance: bool) -> tuple[np.ndarray, dict[str, float], float]:
-    """Levenberg-Marquardt on the kept parameters ``idx``: (values, std per name, residual variance)."""
+           robot: RobotSpec, tool: Tool, fit_compliance: bool) -> tuple[np.ndarray, dict[str, float]]:
+    """Levenberg-Marquardt on the kept parameters ``idx``: (values, standard deviation per name)."""
     w3 = np.repeat(sw.ravel(), 3)[:, None]
 
     def residuals(z):
@@ -278,7 +278,7 @@ def _solve(model: CalibrationModel, x0: np.ndarray, idx: list[int], y: np.ndarra
         std = {nm: float(np.sqrt(max(cov[k, k], 0.0))) for k, nm in enumerate(names)}
     except np.linalg.LinAlgError:
         std = {}
-    return z, std, sigma2
+    return z, std
 
 
 def identify(robot: RobotSpec, tool: Tool, q: np.ndarray, y_tracker: np.ndarray, *,
@@ -331,7 +331,7 @@ def identify(robot: RobotSpec, tool: Tool, q: np.ndarray, y_tracker: np.ndarray,
         raise EvaluationError(f"too few tracker points to calibrate ({n} points for {len(selection.kept)} parameters)")
     g0 = model.g.copy()
     while True:
-        z, std, sigma2 = _solve(model, x0, [model.index[nm] for nm in selection.kept], y, sw, robot, tool,
+        z, std = _solve(model, x0, [model.index[nm] for nm in selection.kept], y, sw, robot, tool,
                                 fit_compliance)
         # A compliance the data leave looser than any joint's (the wrist roll's tiny inertial
         # load, a joint whose gravity torque hardly changes) is not identified: drop, refit.
