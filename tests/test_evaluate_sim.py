@@ -176,3 +176,19 @@ def test_a_calibration_registration_takes_the_orientation_from_its_model(campaig
     both = evaluate_run(run, registration=cal_file, calibration=cal_file, source="rpd", estimators=["fk-cal"])
     assert both["registration"]["source"] == alone["registration"]["source"] == "fk"
     assert both["estimators"]["fk-cal"]["axes"] == alone["estimators"]["fk-cal"]["axes"]
+
+
+def test_calibration_with_moving_samples_identifies_joint_1(campaign, tmp_path):
+    """Moving, joint 1 carries the inertial load (at standstill nothing): its compliance comes
+    out near the simulated 1/stiffness, with the tracker's leftover time shift beside it."""
+    _, runs = campaign
+    held_out = [runs["triangle_f150_r01"], runs["iso_f150_r01"]]
+    res = calibrate_runs([runs["calibration_f100_r01"]], tmp_path / "cal.toml", motion=True, validate=held_out)
+    true_compliance = 1.0 / np.asarray(truth_meta(runs["calibration_f100_r01"])["joints"]["stiffness_nm_rad"])
+    assert "compliance[1]" in res.identification.selection.kept
+    assert res.calibration.joint_compliance[0] == pytest.approx(true_compliance[0], rel=0.25)
+    assert abs(res.identification.values["time_shift"]) < 1e-3          # s: the alignment's leftover
+    assert res.data.n_motion > 100
+    for v in res.validation:
+        assert v["calibrated"]["smr_vs_truth"]["3d"]["rmse_m"] < 50e-6, v["run"]
+    assert "tracker time shift against the encoders" in (tmp_path / "cal.toml").read_text()

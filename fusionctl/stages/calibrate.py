@@ -32,7 +32,7 @@ import polars as pl
 
 from fusionctl import __version__
 from fusionctl.core import elastic, metrics
-from fusionctl.core.identification import GaugeAlignment, IdentificationResult, align_gauge, identify
+from fusionctl.core.identification import TIME_SHIFT, GaugeAlignment, IdentificationResult, align_gauge, identify
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.robot import Calibration, RobotSpec, Tool
 from fusionctl.errors import ConfigError, EvaluationError, unknown_choice
@@ -323,6 +323,9 @@ def _header(result: CalibrateResult) -> str:
              "# held at zero (not identifiable from one reflector, see docs/evaluation.md):"]
     for name, why in sel.dropped.items():
         lines.append(f"#   {name}: {why}")
+    if TIME_SHIFT in ident.values:
+        lines.append(f"# tracker time shift against the encoders (what the clock alignment left): "
+                     f"{ident.values[TIME_SHIFT] * 1e3:+.3f} ms +- {ident.std.get(TIME_SHIFT, float('nan')) * 1e3:.3f} ms")
     if result.gauge is not None:
         g = result.gauge
         lines.append(f"# gauge from the controller's TCP at {g.n_poses} poses (fit RMS {g.rms_position_m * 1e6:.1f} um, "
