@@ -58,6 +58,13 @@ class TrackerOptions:
     min_distance_m: float = field(default=0.1, metadata={
         "unit": "m", "doc": "the farthest point must be at least this far from the tracker (0: no check)"})
 
+    def __post_init__(self) -> None:
+        # checks of the values alone, so that run.toml's key is named before any file is read
+        if len(self.delimiter.encode()) > 1:
+            raise ConfigError(f"a delimiter is one character, got {self.delimiter!r}", key="delimiter")
+        if self.rate_hz is not None and not 1e-3 <= self.rate_hz <= MAX_RATE_HZ:
+            raise ConfigError(f"must lie in [0.001, {MAX_RATE_HZ:g}] Hz, got {self.rate_hz!r}", key="rate_hz")
+
 
 def looks_like(head: str) -> str | None:
     """'tracker-csv' or 'tracker-points' when the text ``head`` is such an export, else None."""
@@ -90,10 +97,11 @@ def _unit_of(name: str) -> str:
 def read(path: str | Path, options: dict[str, Any] | None = None, *, format: str = "tracker-csv") -> Stream:
     """Parse a tracker export; x, y, z in m (null during dropouts) on the tracker clock."""
     path = Path(path)
-    opts = build_config(TrackerOptions, options, source=f"[devices.tracker.options] of {path.name}")
-    if len(opts.delimiter.encode()) > 1:
-        raise ConfigError(f"a delimiter is one character, got {opts.delimiter!r}", file=path,
-                          key="devices.tracker.options.delimiter")
+    try:
+        opts = build_config(TrackerOptions, options, source=f"[devices.tracker.options] of {path.name}")
+    except ConfigError as exc:
+        key = "devices.tracker.options" + (f".{exc.key}" if exc.key else "")
+        raise ConfigError(exc.message, file=path, key=key) from None
     preset = opts.preset or ("points" if format == "tracker-points" else "timed")
     d = text.read_delimited(path, comment="#", delimiter=opts.delimiter or None,
                             header=None if preset == "points" else True,
@@ -122,9 +130,6 @@ def read(path: str | Path, options: dict[str, Any] | None = None, *, format: str
     if not tcol and opts.rate_hz is None:
         raise ConfigError("the export has no time column: set [devices.tracker.options] rate_hz "
                           "(or time_column)", file=path, key="devices.tracker.options.rate_hz")
-    if opts.rate_hz is not None and not 1e-3 <= opts.rate_hz <= MAX_RATE_HZ:
-        raise ConfigError(f"must lie in [0.001, {MAX_RATE_HZ:g}] Hz, got {opts.rate_hz!r}", file=path,
-                          key="devices.tracker.options.rate_hz")
     declared = {_unit_of(c) for c in xyz} - {""}
     if len(declared) > 1:
         raise DataError(f"x, y, z columns declare different units ({', '.join(sorted(declared))})", **where)

@@ -109,6 +109,9 @@ def main() -> None:
     write("run_unknown_format.toml", sub(RUN, 'format = "rtde"', 'format = "rtde-csv"'))
     write("run_options_not_a_table.toml", RUN + 'options = "fast"\n')
     write("run_options_unknown_key.toml", RUN + "[devices.robot.options]\ngap = 2.0\n")
+    # the option's value is checked before the file is read (so any existing file does here)
+    write("run_options_bad_value.toml", RUN + '\n[devices.tracker]\nfile = "raw/rtde.csv"\n'
+          'format = "tracker-points"\n[devices.tracker.options]\nrate_hz = 0.0\n')
     write("run_unknown_tool.toml", sub(RUN, 'tool = "sensing-unit"', 'tool = "sensing-unti"'))
     write("run_calibration_missing.toml", sub(RUN, "tool = ", 'calibration = "cal.toml"\ntool = '))
     write("run_timing_not_a_table.toml", sub(RUN, "tool = ", 'timing = "auto"\ntool = '))
