@@ -94,6 +94,19 @@ def _tool_frame(kin, name):
     return np.linalg.inv(kin.pose(q0, "tool")) @ kin.pose(q0, name)
 
 
+def _xsens_interval_mean(motion, t_ref: np.ndarray, signal) -> np.ndarray:
+    """(N, 3) mean of ``signal(q, qd, qdd)`` over the 10 ms interval centred on each stamp
+    (trapezoid rule on 11 points), as an Xsens sample at 100 Hz integrates its sensors."""
+    sub = np.linspace(-0.005, 0.005, 11)
+    w = np.full(sub.size, 1.0)
+    w[[0, -1]] = 0.5
+    out = np.zeros((t_ref.size, 3))
+    for dt_k, w_k in zip(sub, w / w.sum()):
+        q, qd, qdd = motion(t_ref + dt_k)
+        out += w_k * np.array([signal(a, b, c) for a, b, c in zip(q, qd, qdd)])
+    return out
+
+
 def _dev_times(clock, fs):
     off, drift, t0, dur = clock
     td = t0 + np.arange(0.0, dur, 1.0 / fs)
@@ -400,13 +413,7 @@ def joint_space_run(kin):
     truth = {}
     td, tref, truth["imu"] = _dev_times(clocks["imu"], 100.0)
     # an Xsens sample is the mean specific force over the 10 ms interval centred on its stamp
-    sub = np.linspace(-0.005, 0.005, 11)
-    w = np.full(sub.size, 1.0)
-    w[[0, -1]] = 0.5
-    f = np.zeros((td.size, 3))
-    for dt_k, w_k in zip(sub, w / w.sum()):
-        qd_, vd_, ad_ = motion(tref + dt_k)
-        f += w_k * np.array([kin.specific_force(a, b, c, "imu") for a, b, c in zip(qd_, vd_, ad_)])
+    f = _xsens_interval_mean(motion, tref, lambda a, b, c: kin.specific_force(a, b, c, "imu"))
     f += rng.normal(0, 0.003, f.shape)
     streams["imu"] = pl.DataFrame({"t_ns": _ns(td), "acc_x": f[:, 0], "acc_y": f[:, 1], "acc_z": f[:, 2]})
     td, tref, truth["optical"] = _dev_times(clocks["optical"], 490.0)
@@ -565,13 +572,7 @@ def _turning_imu_run(kin, seed=15):
     robot = pl.DataFrame({"t_ns": _ns(tr), **{f"actual_q_{i}": q[:, i] + rng.normal(0, 5e-6, tr.size)
                                               for i in range(6)}})
     td, tref, truth = _dev_times(_clocks(motion, {"imu": (0.8, 70.0)})["imu"], 100.0)
-    sub = np.linspace(-0.005, 0.005, 11)
-    w = np.full(sub.size, 1.0)
-    w[[0, -1]] = 0.5
-    gyr = np.zeros((td.size, 3))
-    for dt_k, w_k in zip(sub, w / w.sum()):
-        qk, vk, _ = motion(tref + dt_k)
-        gyr += w_k * np.array([kin.velocity(a, b, "imu", FRAMES_LOCAL)[3:] for a, b in zip(qk, vk)])
+    gyr = _xsens_interval_mean(motion, tref, lambda a, b, c: kin.velocity(a, b, "imu", FRAMES_LOCAL)[3:])
     qo, _, _ = motion(tref)
     R_nav_imu = (Rotation.from_euler("z", 40, degrees=True) * Rotation.from_matrix(kin.poses(qo, "imu")[:, :3, :3])
                  * Rotation.from_rotvec(rng.normal(0.0, 1e-4, (td.size, 3))))
