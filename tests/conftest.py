@@ -3,10 +3,10 @@
 from pathlib import Path
 
 import pytest
-from _slow import is_slow_fixture, slow_setup
 
-FIXTURES = Path(__file__).parent / "fixtures"
-REAL = FIXTURES / "real"
+from tests.support import REAL
+from tests.support.slow import is_slow_fixture, slow_setup
+
 
 
 @pytest.fixture
@@ -30,14 +30,14 @@ def update_golden(request) -> bool:
 @slow_setup
 def golden_campaign(tmp_path_factory) -> Path:
     """The golden campaign (tests/golden/campaign.toml), simulated and processed once per session."""
-    from _golden import build_campaign
+    from tests.support.golden import build_campaign
 
     root = tmp_path_factory.mktemp("golden") / "campaign"
     build_campaign(root)
     return root
 
 
-# --- the slow mark (tests/_slow.py) ---------------------------------------------------------
+# --- the slow mark (tests/support/slow.py) ---------------------------------------------------------
 
 def pytest_collection_modifyitems(config, items):
     for item in items:

@@ -44,7 +44,7 @@ def _worker_init(parent_pid: int, threads: int) -> None:
     if os.getppid() != parent_pid:  # the parent died before prctl took effect
         os._exit(1)
     # Not the BLAS thread count: it changes the summation order of long dot products (the
-    # clock fit), hence the last bits, and --jobs must not change outputs (tests/test_determinism.py).
+    # clock fit), hence the last bits, and --jobs must not change outputs (tests/hardening/test_determinism.py).
     for var in ("POLARS_MAX_THREADS",):
         os.environ.setdefault(var, str(threads))
 

@@ -10,7 +10,7 @@ WIDTH = 100
 HEADER = """# Command-line reference
 
 Generated from the click command tree by `fusionctl cli-docs --out docs/cli.md`; do not edit
-by hand (`tests/test_cli_docs.py` fails when this file is out of date). Commands in
+by hand (`tests/cli/test_cli_docs.py` fails when this file is out of date). Commands in
 pipeline order; every page ends with examples.
 """
 

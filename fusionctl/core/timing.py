@@ -346,7 +346,7 @@ def _kabsch(P: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class _KnotSpline:
     """Not-a-knot cubic spline through the columns of ``y`` (M knots x Q) at the knots ``x``.
 
-    The same numbers as ``CubicSpline(x, y, axis=0)``, to the last bit (tests/test_timing.py;
+    The same numbers as ``CubicSpline(x, y, axis=0)``, to the last bit (tests/core/test_timing.py;
     except with exactly 3 knots, where scipy's dense solve rounds by the column count), in less
     memory: it keeps the knot slopes beside ``y`` (8 bytes per knot and column instead
     of the 32 of the polynomial coefficients, built one column at a time) and evaluates in
@@ -1066,7 +1066,7 @@ def _signals_optical(ref: ReferenceMotion, df: pl.DataFrame, cfg: TimingConfig, 
     """Optical velocity along each sensor's axis vs the RPD velocity of os_k, with the gain model.
 
     On the paper's runs the estimate is efficient: its spread is within ~15 % of the
-    Cramér-Rao bound of this model (docs/timing.md, tests/test_timing_optical_bound.py).
+    Cramér-Rao bound of this model (docs/timing.md, tests/core/test_timing_optical_bound.py).
     """
     ks = sorted(int(m.group(1)) for c in df.columns if (m := re.match(r"^(?:velocity|distance)_(\d+)$", c)))
     ks = sorted(set(ks))

@@ -6,7 +6,7 @@ Each file is what a lab's tool actually produces when something went wrong: cut 
 another delimiter, mixed line endings, a header of another firmware, missing columns,
 NaN runs, time going back or repeating, counters that wrap, empty, binary. cases.toml
 says which device reads each file and what must happen. (Units off by 1000 need a run
-with motion to show: tests/test_bad_inputs_readers.py makes those from the golden
+with motion to show: tests/hardening/test_bad_inputs_readers.py makes those from the golden
 campaign's triangle; ROS 2 bags are written there too, with rosbags' writer.)
 The files are checked in; this script documents how they were made. The cases of
 tests/bad_inputs/ (one folder up, the ingest engineer's) are not repeated here.

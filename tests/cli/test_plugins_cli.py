@@ -1,0 +1,122 @@
+"""`fusionctl plugins` and a real third-party plugin: examples/fusionctl-example-estimator."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from importlib.metadata import EntryPoint
+from pathlib import Path
+
+import numpy as np
+import pytest
+from tests.support.slow import slow_setup
+from tests.support.aligned_run import SERVO_LAG_S, make_run
+from click.testing import CliRunner
+
+import fusionctl.estimators as est
+from fusionctl.cli import cli
+from fusionctl.io.parquet import read_table
+from fusionctl_estimators.complementary import ComplementaryEstimator
+from fusionctl_estimators.fk import FKEstimator
+
+EXAMPLE = Path(__file__).parents[2] / "examples" / "fusionctl-example-estimator"
+
+
+def _invoke(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
+
+
+def test_plugins_lists_builtins_with_package_version_and_config():
+    res = _invoke("plugins")
+    assert res.exit_code == 0
+    lines = res.stdout.splitlines()
+    assert "rpd 1.0  (fusionctl)  requires: robot" in lines
+    assert f"fk {FKEstimator.version}  (fusionctl)  requires: robot" in lines
+    assert any(line.startswith(f"complementary {ComplementaryEstimator.version}  (fusionctl)") for line in lines)
+    assert ("    crossover_hz_optical: float = 1.0 [Hz]  position crossover: FK below, integrated "
+            "fused velocity above") in lines
+
+
+def test_plugins_json_describes_every_field():
+    res = _invoke("plugins", "--json")
+    assert res.exit_code == 0
+    entries = {e["name"]: e for e in json.loads(res.stdout)}
+    comp = entries["complementary"]
+    assert comp["status"] == "ok" and comp["package"] == "fusionctl" and comp["version"] == ComplementaryEstimator.version
+    assert comp["entry_point"] == "fusionctl_estimators.complementary:ComplementaryEstimator"
+    fields = {f["name"]: f for f in comp["config"]}
+    assert fields["crossover_hz_imu"] == {"name": "crossover_hz_imu", "type": "float", "default": 10.0,
+                                          "unit": "Hz", "doc": fields["crossover_hz_imu"]["doc"]}
+    assert fields["use_imu"]["type"] == "bool" and fields["use_imu"]["default"] is True
+    assert entries["fk"]["config"][0]["default"] is None
+    # the EKF is another engineer's: whatever its state it is listed, ok or broken with a reason
+    assert entries["ekf"]["status"] == "ok" or entries["ekf"]["error"]
+
+
+def test_broken_plugins_are_listed_with_the_reason_not_fatal(monkeypatch, tmp_path):
+    (tmp_path / "plugins_cli_broken.py").write_text("raise RuntimeError('licence server unreachable')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    real = list(est._installed_entry_points())
+    monkeypatch.setattr(est, "_installed_entry_points", lambda: real + [
+        EntryPoint("gone", "no_such_module_xyz:Est", est.GROUP),
+        EntryPoint("crashy", "plugins_cli_broken:Est", est.GROUP)])
+    res = _invoke("plugins")
+    sys.modules.pop("plugins_cli_broken", None)
+    assert res.exit_code == 0
+    out = res.stdout
+    assert "gone  BROKEN  (no_such_module_xyz:Est)" in out
+    assert "cannot be imported from no_such_module_xyz:Est: ModuleNotFoundError: No module named 'no_such_module_xyz'" in out
+    assert "RuntimeError: licence server unreachable" in out
+    assert "rpd 1.0  (fusionctl)" in out                     # the others are unaffected
+
+
+@pytest.fixture(scope="module")
+@slow_setup
+def installed_example(tmp_path_factory):
+    """pip-install the example package (no deps, no build isolation) into a private target dir."""
+    tmp = tmp_path_factory.mktemp("example")
+    src = tmp / "src"
+    shutil.copytree(EXAMPLE, src)                   # keep build/ and egg-info out of the repo
+    target = tmp / "site"
+    proc = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps",
+                           "--no-build-isolation", "--no-index", "--target", str(target), str(src)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert (target / "fusionctl_example_estimator").is_dir()
+    return target
+
+
+def test_example_package_registers_and_runs_end_to_end(installed_example, monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(installed_example))
+    try:
+        res = _invoke("plugins", "--json")
+        target = {e["name"]: e for e in json.loads(res.stdout)}["target"]
+        assert target["status"] == "ok"
+        assert target["package"] == "fusionctl-example-estimator" and target["package_version"] == "0.1.0"
+        assert target["config"] == [{"name": "lag_s", "type": "float", "default": 0.0, "unit": "s",
+                                     "doc": "servo lag: the TCP at t follows the command of t - lag_s"}]
+
+        root = tmp_path / "run"
+        truth = make_run(root, duration_s=1.0, streams=("robot",))
+        res = _invoke("run", root, "-e", "target", "--set", f"lag_s={SERVO_LAG_S}")
+        assert res.exit_code == 0, res.stderr
+        df, meta = read_table(root / "estimates" / "target.parquet", schema="estimate")
+        assert meta["estimator"]["package"] == "fusionctl-example-estimator"
+        assert meta["estimator"]["config"] == {"lag_s": SERVO_LAG_S}
+        # the command of t - lag is the motion at t: the delayed command reproduces the TCP
+        # (after the first lag, and up to linear interpolation between 2 ms samples)
+        xyz = df.select("x", "y", "z").to_numpy()
+        assert np.abs(xyz[3:] - truth.tcp[3:]).max() < 1e-9
+        # undelayed, it leads the motion by the lag: |error| = TCP speed x 4 ms (first order)
+        _invoke("run", root, "-e", "target", "--label", "target-0")
+        lead = read_table(root / "estimates" / "target-0.parquet")[0].select("x", "y", "z").to_numpy()
+        speed = np.linalg.norm(np.gradient(truth.tcp, 0.002, axis=0), axis=1)
+        inner = slice(50, -5)
+        np.testing.assert_allclose(np.linalg.norm(lead - truth.tcp, axis=1)[inner],
+                                   speed[inner] * SERVO_LAG_S, rtol=0.02, atol=1e-8)
+        res = _invoke("run", root, "-e", "target", "--set", "lag_s=-1", "--label", "neg")
+        assert res.exit_code == 2 and "key 'lag_s'" in res.stderr and "must not be negative" in res.stderr
+    finally:
+        sys.modules.pop("fusionctl_example_estimator", None)
