@@ -17,13 +17,11 @@ GROUPS = (ESTIMATORS, FORMATS)
 
 @functools.cache
 def entry_points(group: str) -> tuple[metadata.EntryPoint, ...]:
-    """The installed entry points of ``group``, by name, first distribution on sys.path winning."""
+    """The installed entry points of ``group``, sorted by name. A name two distributions
+    register appears twice: the caller reports the clash rather than picking one."""
     if group not in GROUPS:
         raise ValueError(f"unknown entry-point group {group!r}; one of {', '.join(GROUPS)}")
-    seen: dict[str, metadata.EntryPoint] = {}
-    for ep in metadata.entry_points(group=group):
-        seen.setdefault(ep.name, ep)
-    return tuple(sorted(seen.values(), key=lambda ep: ep.name))
+    return tuple(sorted(metadata.entry_points(group=group), key=lambda ep: ep.name))
 
 
 def refresh() -> None:
