@@ -98,7 +98,7 @@ def table_lines(doc: dict[str, Any], stat: str = "rmse_m", reference: str = "tra
 
 def render_html(doc: dict[str, Any]) -> str:
     """The comparison page (reports/compare.html.j2: autoescaped, the reports' stylesheet)."""
-    from fusionctl.report.render import env
+    from fusionctl.report.render import env  # jinja2: only the HTML page needs it
 
     names = {"rmse_m": "RMSE", "std_m": "Std", "maxae_m": "maxAE"}
     tables = []

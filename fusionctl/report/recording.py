@@ -36,14 +36,14 @@ def _rgb(hex_colour: str) -> list[int]:
 
 
 def _part(name: str) -> str:
-    import rerun as rr
+    import rerun as rr  # heavy: loaded when a recording is written
 
     return rr.escape_entity_path_part(str(name))
 
 
 def run_recording(data: RunData) -> bytes:
     """Encode the run as an .rrd (with its default blueprint); empty bytes if nothing to show."""
-    import rerun as rr
+    import rerun as rr  # heavy: loaded when a recording is written
     import rerun.blueprint as rrb
 
     rec = rr.RecordingStream("fusionctl", send_properties=True)

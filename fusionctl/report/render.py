@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -415,8 +416,6 @@ def fmt_stat_um(stat) -> str:
 def _href(from_dir: Path, target: Path | None) -> str | None:
     if target is None:
         return None
-    import os
-
     rel = os.path.relpath(target, from_dir)
     return "/".join(quote(p) for p in Path(rel).parts)
 

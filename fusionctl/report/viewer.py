@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import os
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
+from urllib.parse import quote
 
 from fusionctl.errors import FusionError
 
@@ -84,8 +86,6 @@ def open_viewer(target: str | Path) -> int:
 
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port nobody listens on at ``host`` right now."""
-    import socket
-
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
@@ -100,8 +100,6 @@ def serve_web(target: str | Path, *, port: int | None = None, grpc_port: int | N
     opens the viewer connected to the recording. Both run in this process's background
     threads: keep the process alive while the page is in use. Needs no display.
     """
-    from urllib.parse import quote
-
     rrd = find_recording(target)
     try:
         import rerun as rr
