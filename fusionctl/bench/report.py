@@ -9,7 +9,7 @@ machine, best of the repeats; ``*_cpu_s`` process CPU seconds (the goal: at most
 per run report), split into reading, figures, recording and HTML.
 
 Floor: ``figure_floor_cpu_s`` draws the same figures (the same sizes and axes grids, as
-``figures._new`` was called for the run) with no data in them and encodes them the same
+``run_figures.new_figure`` was called for the run) with no data in them and encodes them the same
 way: what matplotlib's axes, ticks, labels and the PNG cost before a single line is drawn.
 Sizes: ``run_page_kb`` is index.html (every figure embedded; goal 600 KB), beside the
 figures' PNG bytes and the recording.
@@ -36,14 +36,14 @@ def _best(fn, repeats: int) -> tuple[float, float]:
 
 def _parts_cpu(run_dir: Path, repeats: int) -> dict:
     """CPU seconds of a run report's parts (best of ``repeats``) and the figures' floor."""
-    from fusionctl.report import figures, recording, render
+    from fusionctl.report import drawing, recording, render, run_figures
     from fusionctl.report.model import palette_for
-    from fusionctl.stages.report import load_run
+    from fusionctl.report.run_loader import load_run
 
     _, read = _best(lambda: load_run(run_dir), repeats)
     data = load_run(run_dir)
     layouts, n_axes = [], []
-    new = figures._new
+    new = run_figures.new_figure
 
     def recording_new(*a, **kw):
         layouts.append((a, kw))
@@ -52,19 +52,19 @@ def _parts_cpu(run_dir: Path, repeats: int) -> dict:
         return fig, axes
 
     with palette_for(data.estimators):
-        figures._new = recording_new
+        run_figures.new_figure = recording_new
         try:
-            figs = figures.run_figures(data)
+            figs = run_figures.run_figures(data)
         finally:
-            figures._new = new
-        _, draw = _best(lambda: figures.run_figures(data), repeats)
+            run_figures.new_figure = new
+        _, draw = _best(lambda: run_figures.run_figures(data), repeats)
         _, rrd = _best(lambda: recording.run_recording(data), repeats)
         _, html = _best(lambda: render.render_run(data, figs, recording_name="recording.rrd"), repeats)
 
-    @figures._draw
+    @drawing.report_style
     def empty_figures():
         for a, kw in layouts:
-            figures._png(new(*a, **kw)[0])
+            drawing.encode_png(new(*a, **kw)[0])
 
     _, floor = _best(empty_figures, repeats)
     return {"run_read_cpu_s": round(read, 3), "run_figures_cpu_s": round(draw, 3),
@@ -76,7 +76,9 @@ def _parts_cpu(run_dir: Path, repeats: int) -> dict:
 def run(quick: bool = False) -> dict:
     """Time one run report and a campaign report; returns the figures (s, ratios)."""
     from fusionctl.report.synthetic import write_synthetic_campaign, write_synthetic_run
-    from fusionctl.stages.report import load_campaign, load_run, report_campaign, report_run
+    from fusionctl.report.campaign_loader import load_campaign
+    from fusionctl.report.run_loader import load_run
+    from fusionctl.stages.report import report_campaign, report_run
 
     laps = 1 if quick else 5
     groups = (("triangle", 50.0), ("triangle", 150.0), ("circle", 150.0), ("iso", 150.0))

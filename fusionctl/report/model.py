@@ -1,6 +1,6 @@
-"""What a report shows, as plain data: filled by ``fusionctl.stages.report``, drawn by
-``figures``, ``recording`` and ``render``. Positions in base (m), times in seconds since
-the run's time origin ``t0_ns`` on the reference clock."""
+"""What a report shows, as plain data: filled by ``run_loader`` and ``campaign_loader``,
+drawn by ``run_figures``, ``campaign_figures``, ``recording`` and ``render``. Positions in
+base (m), times in seconds since the run's time origin ``t0_ns`` on the reference clock."""
 
 from __future__ import annotations
 
@@ -160,3 +160,38 @@ class RunData:
 
     def estimate_traces(self) -> list[Trace]:
         return [self.traces[n] for n in estimator_order(self.estimators) if n in self.traces]
+
+
+SCORED = ("ok", "partial")   # campaign run statuses whose metrics are in the campaign's tables
+
+
+@dataclass
+class CampaignRun:
+    """One run of a campaign as the campaign report lists it."""
+
+    name: str
+    dir: Path | None
+    path: str = ""
+    feed_mm_s: float | None = None
+    repetition: int | None = None
+    status: str = "ok"          # ok | partial (scored, a stage failed) | failed | not evaluated | reference
+    error: str = ""
+    metrics: dict[str, Any] | None = None
+    report: Path | None = None  # the run's index.html when it exists
+
+
+@dataclass
+class CampaignData:
+    """Every run of a campaign folder (``campaign_loader.load_campaign``)."""
+
+    root: Path
+    name: str
+    runs: list[CampaignRun] = field(default_factory=list)
+    spec: dict[str, Any] = field(default_factory=dict)
+    # campaign-summary.json "failed": {"stage", "run" (None: a campaign stage), "error"} each
+    failed_stages: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def scored(self) -> list[CampaignRun]:
+        """The runs in the campaign's tables: evaluated, whether or not some stage of theirs failed."""
+        return [r for r in self.runs if r.status in SCORED and r.metrics is not None]

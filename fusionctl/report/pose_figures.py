@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 
-from fusionctl.report.figures import Figure, _draw, _new, _png
+from fusionctl.report.drawing import Figure, encode_png, new_figure, report_style
 
 
 def _norms(res: pl.DataFrame, model: str) -> np.ndarray | None:
@@ -24,13 +24,13 @@ def _models(res: pl.DataFrame) -> list[tuple[str, np.ndarray]]:
     return [(m, n) for m in ("nominal", "calibrated") if (n := _norms(res, m)) is not None]
 
 
-@_draw
+@report_style
 def workspace(res: pl.DataFrame) -> Figure:
     fig = Figure("pose-workspace", "Residual over the workspace",
                  "3-D residual (mm) of each pose at its flange position in base, seen from above and from the side.")
     models = _models(res)
     base = res.select("base_x", "base_y", "base_z").to_numpy()
-    f, axes = _new(10, 3.6 * len(models), len(models), 2, margins=(0.7, 0.9, 0.35, 0.5))
+    f, axes = new_figure(10, 3.6 * len(models), len(models), 2, margins=(0.7, 0.9, 0.35, 0.5))
     vmax = max(float(np.percentile(n, 99)) for _, n in models)
     for row, (name, n) in enumerate(models):
         order = np.argsort(n)
@@ -43,11 +43,11 @@ def workspace(res: pl.DataFrame) -> Figure:
             ax.set_title(f"{name}: RMS {np.sqrt(np.mean(n ** 2)):.3f} mm")
             ax.set_aspect("equal", adjustable="datalim")
         f.colorbar(sc, ax=axes[row][1], label="3-D residual (mm)")
-    fig.png = _png(f)
+    fig.png = encode_png(f)
     return fig
 
 
-@_draw
+@report_style
 def temperature(res: pl.DataFrame) -> Figure:
     fig = Figure("pose-temperature", "Residual against temperature",
                  "3-D residual (mm) of each pose against the temperature of its measurement.")
@@ -55,21 +55,21 @@ def temperature(res: pl.DataFrame) -> Figure:
         fig.reason = "the table has no temperature"
         return fig
     t = res["temperature"].to_numpy()
-    f, axes = _new(10, 3.2)
+    f, axes = new_figure(10, 3.2)
     ax = axes[0][0]
     for name, n in _models(res):
         ax.scatter(t, n, s=3, alpha=0.5, label=name, linewidths=0)
     ax.set_xlabel("temperature (degC)")
     ax.set_ylabel("3-D residual (mm)")
     ax.legend()
-    fig.png = _png(f)
+    fig.png = encode_png(f)
     return fig
 
 
-@_draw
+@report_style
 def histogram(res: pl.DataFrame) -> Figure:
     fig = Figure("pose-histogram", "Residual histogram", "Distribution of the 3-D residuals (mm).")
-    f, axes = _new(10, 3.2)
+    f, axes = new_figure(10, 3.2)
     ax = axes[0][0]
     models = _models(res)
     top = max(float(n.max()) for _, n in models)
@@ -79,7 +79,7 @@ def histogram(res: pl.DataFrame) -> Figure:
     ax.set_xlabel("3-D residual (mm)")
     ax.set_ylabel("poses")
     ax.legend()
-    fig.png = _png(f)
+    fig.png = encode_png(f)
     return fig
 
 

@@ -18,14 +18,14 @@ from fusionctl.io.parquet import read_metadata, read_table, sink_table, write_ta
 
 
 def _figure_png() -> bytes:
-    from fusionctl.report import figures
+    from fusionctl.report import drawing
 
-    @figures._draw
+    @drawing.report_style
     def draw():
-        fig, axes = figures._new(4.0, 3.0)
+        fig, axes = drawing.new_figure(4.0, 3.0)
         axes[0, 0].plot([0, 1, 2], [0, 1, 0], color="#d62728", lw=2)
         axes[0, 0].set_title("a title")
-        return figures._png(fig)
+        return drawing.encode_png(fig)
 
     return draw()
 

@@ -20,8 +20,9 @@ from fusionctl.cli import cli
 from fusionctl.report import aggregate as agg_mod
 from fusionctl.report import analysis
 from fusionctl.report.render import fmt_pct, fmt_um
+from fusionctl.report.run_loader import load_run, waypoint_array
 from fusionctl.report.synthetic import write_synthetic_campaign, write_synthetic_run
-from fusionctl.stages.report import load_run, report_campaign, report_run, waypoint_array
+from fusionctl.stages.report import report_campaign, report_run
 
 XSS = "<script>alert(1)</script>"
 IMG_XSS = "<img src=x onerror=alert(2)>"
@@ -511,7 +512,7 @@ def test_fig6_draws_fk_estimates_under_any_label(tmp_path):
     (the campaign's names) is FK and must be drawn, matched by its plugin, not its file name."""
     import shutil as _sh
 
-    from fusionctl.report import figures
+    from fusionctl.report import run_figures
 
     run = write_synthetic_run(tmp_path / "run", estimators=("rpd", "fk"))
     est = run / "estimates"
@@ -522,7 +523,7 @@ def test_fig6_draws_fk_estimates_under_any_label(tmp_path):
     fk = doc["estimators"].pop("fk")
     doc["estimators"]["fk-nominal"] = doc["estimators"]["fk-calibrated"] = fk
     mf.write_text(json.dumps(doc))
-    fig = figures.fk_rpd_tracker(load_run(run))
+    fig = run_figures.fk_rpd_tracker(load_run(run))
     assert fig.png is not None, fig.reason
     assert set(fig.sources) == {"tracker", "rpd", "fk-nominal", "fk-calibrated"}
 

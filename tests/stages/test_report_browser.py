@@ -139,7 +139,7 @@ def test_campaign_report_in_chromium(browser, tmp_path):
 # --- layout at the common screen widths -------------------------------------------------------------
 
 SIX = ("rpd", "fk-calibrated", "fk-nominal", "complementary", "ekf", "ekf-elastic")   # the demo's estimators
-SMALLEST_FONT_PT = 6.5      # the smallest text in the figures (annotations), fusionctl.report.figures
+SMALLEST_FONT_PT = 6.5      # the smallest text in the figures (bar annotations, report.drawing)
 MIN_TEXT_PX = 8.0           # what is still legible on screen
 
 
@@ -156,7 +156,7 @@ def _layout(page) -> dict:
 
 
 def _assert_fits_and_legible(page, width: int) -> None:
-    from fusionctl.report.figures import DPI
+    from fusionctl.report.drawing import DPI
 
     got = _layout(page)
     assert got["page"][0] <= got["page"][1], f"the page scrolls sideways at {width} px"

@@ -1,136 +1,27 @@
-"""The report's figures, drawn with matplotlib's Agg canvas (no display, no pyplot state).
+"""The run report's figures: the path in the base plane, the paper's Figs. 4-9 (corner
+zoom, FK/RPD/tracker, ISO detail, metric bars), errors over time, NIS and the sensor streams.
 
 Each function returns a ``Figure`` (PNG bytes, caption) or one with ``png=None`` and the
 ``reason`` it could not be drawn, which the page shows instead. Positions are plotted in
 mm in the robot base frame, errors in µm, times in s since the first robot sample.
-Colours come from ``fusionctl.report.model.colour`` so a source looks the same everywhere.
 """
 
 from __future__ import annotations
 
-import base64
-import functools
-import io
-from dataclasses import dataclass
-
 import matplotlib
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure as MplFigure
 
 from fusionctl.report import analysis
+from fusionctl.report.drawing import (
+    METRIC_TITLE, Figure, bar_panel, break_at_gaps, column_points, encode_png, new_figure,
+    report_style, safe_label,
+)
 from fusionctl.report.model import RunData, Trace, _family, colour, estimator_order
 
-DPI = 110
-PNG_COLOURS = 256         # palette of the PNGs (see _png)
 MAX_LINE_POINTS = 3000    # per line: ~3 per pixel of a 10 in figure (min/max kept where it matters)
-RC = {
-    "font.size": 8.5, "axes.titlesize": 9.5, "axes.labelsize": 8.5, "legend.fontsize": 8,
-    "xtick.labelsize": 8, "ytick.labelsize": 8, "axes.grid": True, "grid.alpha": 0.3,
-    "grid.linewidth": 0.6, "axes.spines.top": False, "axes.spines.right": False,
-    "legend.frameon": False, "lines.solid_capstyle": "round", "axes.formatter.useoffset": False,
-    "figure.facecolor": "white", "savefig.facecolor": "white", "path.simplify": True,
-    "path.simplify_threshold": 0.5,   # px: invisible, and a fifth less drawing time
-    "axes.titley": 1.0,   # titles at the top edge: no tight-bbox pass per axes to place them
-}
 VERTEX_GAP_M = 0.5e-3  # Fig. 9 detail: left out on either side of an interior waypoint
 ARROW = "#e0201b"  # the paper marks the direction of motion with a red arrow
-
-
-@dataclass
-class Figure:
-    """A figure of the report: ``png`` is None when it could not be drawn (see ``reason``)."""
-
-    id: str
-    title: str
-    caption: str = ""
-    png: bytes | None = None
-    reason: str = ""
-    sources: tuple[str, ...] = ()     # the traces drawn (tracker, estimate names), where it matters
-
-    @property
-    def data_uri(self) -> str:
-        return "data:image/png;base64," + base64.b64encode(self.png or b"").decode("ascii")
-
-
-def _label(text: str, max_len: int = 28) -> str:
-    """A user string made safe for matplotlib: no mathtext, not hidden as a '_' legend entry,
-    at most ``max_len`` characters (legends sit in fixed margins)."""
-    text = str(text)
-    if len(text) > max_len:
-        text = text[: max_len - 1] + "…"
-    text = text.replace("$", r"\$")
-    return " " + text if text.startswith("_") else text
-
-
-def _new(w: float, h: float, nrows: int = 1, ncols: int = 1, *,
-         margins: tuple[float, float, float, float] = (0.8, 0.25, 0.35, 0.55),
-         wspace: float = 0.25, hspace: float = 0.3, **kw):
-    """A figure of w x h inches with fixed margins (left, right, top, bottom in inches).
-
-    Fixed margins instead of matplotlib's constrained layout: the layout pass costs about
-    a third of the drawing time, and the report draws ten figures per run.
-    """
-    fig = MplFigure(figsize=(w, h), dpi=DPI)
-    FigureCanvasAgg(fig)
-    left, right, top, bottom = margins
-    fig.subplots_adjust(left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h,
-                        wspace=wspace, hspace=hspace)
-    axes = fig.subplots(nrows, ncols, squeeze=False, **kw)
-    return fig, axes
-
-
-def _png(fig: MplFigure) -> bytes:
-    """The figure drawn once on its Agg canvas, as an indexed-colour PNG.
-
-    The canvas is encoded directly (``savefig`` would draw the figure again) and reduced to
-    at most 256 colours: line art on white loses nothing visible, and the PNG is a third of
-    the size of the RGBA one (the page embeds every figure) and faster to compress.
-    """
-    from PIL import Image
-
-    canvas = fig.canvas
-    canvas.draw()
-    rgb = Image.frombuffer("RGBA", canvas.get_width_height(), canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
-    rgb = rgb.convert("RGB")
-    indexed = rgb.quantize(PNG_COLOURS, method=Image.Quantize.FASTOCTREE)
-    # The octree averages each bucket, so the background would come out light grey: give the
-    # background's entry the exact face colour back (the corner pixel is always background).
-    palette = indexed.getpalette()
-    k = indexed.getpixel((0, 0))
-    palette[3 * k: 3 * k + 3] = rgb.getpixel((0, 0))
-    indexed.putpalette(palette)
-    buf = io.BytesIO()
-    indexed.save(buf, format="png", compress_level=6)
-    return buf.getvalue()
-
-
-def _draw(fn):
-    """Run a drawing function under the report's rcParams."""
-    @functools.wraps(fn)
-    def wrapper(*a, **kw):
-        with matplotlib.rc_context(RC):
-            return fn(*a, **kw)
-    return wrapper
-
-
-def _column_points(fig: MplFigure, ax) -> int:
-    """Points a time-series line needs on ``ax``: a minimum and a maximum per pixel column
-    (``analysis.minmax_indices``), so decimating to it changes nothing visible."""
-    return max(2, 2 * round(ax.get_position().width * fig.get_figwidth() * DPI))
-
-
-def _gapped(t: np.ndarray, *ys: np.ndarray):
-    """Insert NaN where samples are missing (gap > 3 median steps) so lines do not bridge gaps."""
-    t = np.asarray(t, dtype=float)
-    if len(t) < 3:
-        return (t, *ys)
-    dt = np.diff(t)
-    gap = np.flatnonzero(dt > 3 * np.median(dt))
-    if len(gap) == 0:
-        return (t, *ys)
-    t2 = np.insert(t, gap + 1, np.nan)
-    return (t2, *(np.insert(np.asarray(y, dtype=float), gap + 1, np.nan, axis=0) for y in ys))
 
 
 def _style(tr: Trace) -> dict:
@@ -147,7 +38,7 @@ def _xy_mm(tr: Trace, mask: np.ndarray | None = None, max_points: int = MAX_LINE
     xyz = tr.xyz if mask is None else tr.xyz[mask]
     t = tr.t if mask is None else tr.t[mask]
     sl = analysis.decimate(len(t), max_points)
-    t, xyz = _gapped(t[sl], xyz[sl])
+    t, xyz = break_at_gaps(t[sl], xyz[sl])
     return xyz[:, 0] * 1e3, xyz[:, 1] * 1e3
 
 
@@ -212,8 +103,7 @@ def _extent_mm(traces: list[Trace]) -> float:
     return float(max(np.ptp(pts[:, 0]), np.ptp(pts[:, 1]), 1e-3))
 
 
-# --------------------------------------------------------------------------- run figures
-@_draw
+@report_style
 def xy_overlay(data: RunData) -> Figure:
     """Every source's path in the base xy-plane."""
     meta = Figure("xy", "Path in the base xy-plane: tracker and every estimator")
@@ -221,11 +111,11 @@ def xy_overlay(data: RunData) -> Figure:
     if not traces:
         meta.reason = "No path to draw: the run has no estimates, no tracker and no truth."
         return meta
-    fig, ax = _new(7.6, 5.6, margins=(0.8, 1.9, 0.2, 0.55))
+    fig, ax = new_figure(7.6, 5.6, margins=(0.8, 1.9, 0.2, 0.55))
     ax = ax[0, 0]
     for tr in traces:
         x, y = _xy_mm(tr)
-        ax.plot(x, y, label=_label(tr.label), **_style(tr))
+        ax.plot(x, y, label=safe_label(tr.label), **_style(tr))
     ext = _extent_mm(traces)
     _start_arrow(ax, data, ext)
     meta.png = _plan_view_png(fig, ax)
@@ -241,7 +131,7 @@ def _plan_view_png(fig: MplFigure, ax) -> bytes:
     ax.set_xlabel("x in base (mm)")
     ax.set_ylabel("y in base (mm)")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return _png(fig)
+    return encode_png(fig)
 
 
 def _corner(data: RunData) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -275,7 +165,7 @@ def _corner(data: RunData) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     return c[:2], c[:2] - xy[j0], xy[j1] - c[:2]
 
 
-@_draw
+@report_style
 def corner_zoom(data: RunData) -> Figure:
     """The paper's Fig. 5: every source near the corner closest to 90°."""
     meta = Figure("corner", "Zoom at a corner (the paper's Fig. 5)")
@@ -299,7 +189,7 @@ def corner_zoom(data: RunData) -> Figure:
     wide = float(np.clip(1.4 * max(dists + [0.0]), 0.3e-3, 6e-3))
     tight = float(np.clip(3.0 * sorted(dists)[len(dists) // 2] if dists else 0.2e-3, 0.12e-3, 1e-3))
     panels = [wide] if wide < 2.5 * tight else [wide, tight]
-    fig, axes = _new(4.3 * len(panels) + 2.0, 4.6, 1, len(panels), margins=(0.8, 1.95, 0.35, 0.55),
+    fig, axes = new_figure(4.3 * len(panels) + 2.0, 4.6, 1, len(panels), margins=(0.8, 1.95, 0.35, 0.55),
                      wspace=0.35)
     handles: dict[str, object] = {}
     for ax, h in zip(axes[0], panels):
@@ -311,7 +201,7 @@ def corner_zoom(data: RunData) -> Figure:
             if not (m & finite).any():
                 continue
             x, y = _xy_mm(tr, m, max_points=20000)
-            (line,) = ax.plot(x, y, label=_label(tr.label), **{**_style(tr), "lw": _style(tr)["lw"] + 0.3})
+            (line,) = ax.plot(x, y, label=safe_label(tr.label), **{**_style(tr), "lw": _style(tr)["lw"] + 0.3})
             handles.setdefault(line.get_label(), line)
         cm = c * 1e3
         (mark,) = ax.plot([cm[0]], [cm[1]], marker="+", color="#444444", ms=9, mew=1.2, zorder=5, ls="none",
@@ -330,7 +220,7 @@ def corner_zoom(data: RunData) -> Figure:
         ax.set_ylabel("y in base (mm)")
         ax.set_title(f"±{hm:.2f} mm around the corner")
     axes[0, -1].legend(list(handles.values()), list(handles), loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    meta.png = _png(fig)
+    meta.png = encode_png(fig)
     turn = np.degrees(np.arccos(np.clip(np.dot(d_in, d_out) / (np.linalg.norm(d_in) * np.linalg.norm(d_out)
                                                                  or 1.0), -1, 1)))
     meta.caption = (f"The corner at ({c[0] * 1e3:.1f}, {c[1] * 1e3:.1f}) mm where the path turns by "
@@ -350,7 +240,7 @@ def _plugin_family(data: RunData, name: str) -> str:
     return _family(name) or name
 
 
-@_draw
+@report_style
 def fk_rpd_tracker(data: RunData) -> Figure:
     """The paper's Fig. 6: tracker, RPD and FK over the whole path."""
     meta = Figure("fk_rpd", "FK, RPD and tracker over the whole path (the paper's Fig. 6)")
@@ -362,11 +252,11 @@ def fk_rpd_tracker(data: RunData) -> Figure:
         meta.reason = ("Needs the tracker and at least one rpd or fk estimate (any label) "
                        f"(this run has: {', '.join(sorted(have | set(data.estimators))) or 'none of them'}).")
         return meta
-    fig, ax = _new(7.6, 5.6, margins=(0.8, 1.9, 0.2, 0.55))
+    fig, ax = new_figure(7.6, 5.6, margins=(0.8, 1.9, 0.2, 0.55))
     ax = ax[0, 0]
     for tr in traces:
         x, y = _xy_mm(tr)
-        ax.plot(x, y, label=_label(tr.label), **_style(tr))
+        ax.plot(x, y, label=safe_label(tr.label), **_style(tr))
     _start_arrow(ax, data, _extent_mm(traces))
     lines = []
     for tr in traces:
@@ -387,7 +277,7 @@ def fk_rpd_tracker(data: RunData) -> Figure:
     return meta
 
 
-@_draw
+@report_style
 def iso_detail(data: RunData, first: int = 28, last: int = 31) -> Figure:
     """The paper's Fig. 9: the ISO contour between waypoints 28 and 31."""
     meta = Figure("iso_detail", f"ISO contour between waypoints {first} and {last} (the paper's Fig. 9)")
@@ -402,7 +292,7 @@ def iso_detail(data: RunData, first: int = 28, last: int = 31) -> Figure:
         return meta
     segs = set(range(first - 1, last - 1))  # 1-based waypoint k is index k-1; segment k-1 -> k
     traces = _path_traces(data, kinds=("truth", "tracker", "estimate"))
-    fig, axes = _new(10.5, 4.4, 1, 2, margins=(0.8, 1.6, 0.3, 0.55), wspace=0.3, width_ratios=[1, 1.6])
+    fig, axes = new_figure(10.5, 4.4, 1, 2, margins=(0.8, 1.6, 0.3, 0.55), wspace=0.3, width_ratios=[1, 1.6])
     axl, axr = axes[0]
     wl = w[first - 1:last, :2] * 1e3
     axl.plot(wl[:, 0], wl[:, 1], color=colour("command"), lw=0.9, ls=(0, (1, 1.5)), label="commanded")
@@ -438,15 +328,15 @@ def iso_detail(data: RunData, first: int = 28, last: int = 31) -> Figure:
         s, cross = analysis.cross_track_on(tr.xyz[ok, :2], w[:, :2], seg)
         drawn = True
         st = _style(tr)
-        tt, xyz = _gapped(t, tr.xyz[ok])
-        axl.plot(xyz[:, 0] * 1e3, xyz[:, 1] * 1e3, label=_label(tr.label), **st)
+        tt, xyz = break_at_gaps(t, tr.xyz[ok])
+        axl.plot(xyz[:, 0] * 1e3, xyz[:, 1] * 1e3, label=safe_label(tr.label), **st)
         c = cross.copy()
         for k in np.unique(seg):   # per segment: a constant offset would show as steps
             c[seg == k] -= np.median(c[seg == k])
         for k in range(first + 1, last):   # "across the path" is undefined at a vertex
             c[np.abs(s - s_edges[k - 1]) < VERTEX_GAP_M] = np.nan
-        tt, ss, cc = _gapped(t, s, c)
-        axr.plot(ss * 1e3, cc * 1e6, label=_label(tr.label), **{**st, "lw": st["lw"] * 0.9})
+        tt, ss, cc = break_at_gaps(t, s, c)
+        axr.plot(ss * 1e3, cc * 1e6, label=safe_label(tr.label), **{**st, "lw": st["lw"] * 0.9})
     if not drawn:
         meta.reason = f"No source passes between waypoints {first} and {last}."
         return meta
@@ -466,7 +356,7 @@ def iso_detail(data: RunData, first: int = 28, last: int = 31) -> Figure:
     axr.set_xlabel("distance along the commanded path (mm)")
     axr.set_ylabel("deviation across the path, median removed (µm)")
     axr.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    meta.png = _png(fig)
+    meta.png = encode_png(fig)
     meta.caption = ("Left: the section in the base plane with the waypoint numbers. Right: each "
                     "source's signed deviation across the commanded path (+ = left of the direction "
                     "of motion) minus its median on each segment, so that overshoot and the "
@@ -490,7 +380,7 @@ def _shade_standstill(ax, data: RunData) -> None:
         ax.axvspan(a, b, color="#000000", alpha=0.05, lw=0)
 
 
-@_draw
+@report_style
 def errors_over_time(data: RunData, ref: str) -> Figure:
     """Error per axis over time against ``ref`` ("tracker" or "truth"); raw and mean-removed."""
     title = f"Error over time per axis against the {ref}"
@@ -500,20 +390,20 @@ def errors_over_time(data: RunData, ref: str) -> Figure:
         meta.reason = (f"No {ref} to compare with." if ref not in data.traces else
                        f"No estimate overlaps the {ref} in time.")
         return meta
-    fig, axes = _new(10.5, 6.6, 3, 2, margins=(0.8, 0.2, 0.35, 0.9), wspace=0.22, hspace=0.15, sharex=True)
-    columns = _column_points(fig, axes[0, 0])
+    fig, axes = new_figure(10.5, 6.6, 3, 2, margins=(0.8, 0.2, 0.35, 0.9), wspace=0.22, hspace=0.15, sharex=True)
+    columns = column_points(fig, axes[0, 0])
     for name, es in series.items():
         label = data.traces[name].label
         mean = np.nanmean(es.e, axis=0)
         for i, ax_name in enumerate("xyz"):
             keep = analysis.minmax_indices(es.e[:, i], columns)   # the extremes stay visible
-            t, e = _gapped(es.t[keep], es.e[keep, i])
+            t, e = break_at_gaps(es.t[keep], es.e[keep, i])
             for j, offset in enumerate((0.0, mean[i])):
                 ax = axes[i, j]
-                ax.plot(t, (e - offset) * 1e6, color=colour(name), lw=0.7, label=_label(label) if i == 0 else None)
+                ax.plot(t, (e - offset) * 1e6, color=colour(name), lw=0.7, label=safe_label(label) if i == 0 else None)
             if es.sigma is not None:
                 sl = analysis.decimate(len(es.t), columns)
-                ts, sig = _gapped(es.t[sl], es.sigma[sl, i])
+                ts, sig = break_at_gaps(es.t[sl], es.sigma[sl, i])
                 axes[i, 1].fill_between(ts, -2 * sig * 1e6, 2 * sig * 1e6, color=colour(name), alpha=0.12, lw=0)
     for i, ax_name in enumerate("xyz"):
         for j in range(2):
@@ -527,84 +417,14 @@ def errors_over_time(data: RunData, ref: str) -> Figure:
     axes[2, 1].set_xlabel("time since the first robot sample (s)")
     fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="lower center", ncol=min(6, len(series)),
                bbox_to_anchor=(0.5, 0.0))
-    meta.png = _png(fig)
+    meta.png = encode_png(fig)
     meta.caption = (f"Estimate minus {ref} at the {ref}'s samples (the estimate is interpolated "
                     "linearly in time), per axis of the base frame. Grey bands: standstill. "
                     + ("Gaps: tracker beam dropouts." if ref == "tracker" else ""))
     return meta
 
 
-_METRIC_TITLE = {"rmse_m": "RMSE", "maxae_m": "maxAE", "std_m": "Std", "mean_m": "mean"}
-
-
-def _outlier_cap(per_bar_max: list[float]) -> float | None:
-    """A y-limit that keeps small bars readable when some estimators dwarf the rest (FK's
-    millimetre kinematic error beside micrometre fusion errors): 2.2 x the tallest of the
-    rest, when the next taller is more than 6 x that; None when nothing stands out.
-    ``per_bar_max`` is the tallest bar of each estimator."""
-    vals = sorted(v for v in per_bar_max if np.isfinite(v) and v > 0)
-    if len(vals) < 2 or vals[-1] <= 6 * vals[-2]:
-        return None
-    i = len(vals) - 1
-    while i > 0 and vals[i] > 6 * vals[i - 1]:
-        i -= 1
-    return 2.2 * vals[i] if i < len(vals) - 1 else None
-
-
-def _bar_panel(ax, names, labels, axes_names, values, spread=None, points=None) -> list:
-    """Grouped bars: one group per axis, one bar per estimator; values in µm. Bars beyond the
-    outlier cap are cut at the cap, hatched, and labelled with their value. Returns legend
-    handles (plain colour patches, whatever the hatching)."""
-    from matplotlib.patches import Patch
-
-    n = len(names)
-    width = 0.8 / max(n, 1)
-    tops = []  # the tallest bar of each estimator
-    for k in range(n):
-        t = [values[k][a] + ((spread[k].get(a) or 0.0) if spread is not None else 0.0)
-             for a in axes_names if values[k].get(a) is not None]
-        tops.append(max(t) if t else np.nan)
-    cap = _outlier_cap(tops)
-    top = 0.0
-    for k, name in enumerate(names):
-        xs = np.arange(len(axes_names)) + (k - (n - 1) / 2) * width
-        v = np.array([values[k][a] if values[k].get(a) is not None else np.nan for a in axes_names])
-        err = None
-        if spread is not None and any(spread[k].get(a) is not None for a in axes_names):
-            err = np.array([spread[k].get(a) if spread[k].get(a) is not None else 0.0 for a in axes_names])
-        shown = np.minimum(v, cap) if cap is not None else v
-        cut = (v > cap) if cap is not None else np.zeros(len(v), dtype=bool)
-        bars = ax.bar(xs, shown, width * 0.92, color=colour(name),
-                      yerr=np.where(cut, 0.0, err) if err is not None else None,
-                      capsize=2.5 if err is not None else 0, error_kw={"lw": 0.8, "ecolor": "#333"})
-        for b, c in zip(bars, cut):
-            if c:
-                b.set_hatch("///")
-                b.set_edgecolor("white")
-        if points is not None:
-            for x, a, c in zip(xs, axes_names, cut):
-                pts = [p for p in (points[k].get(a) or []) if not c]
-                ax.plot(np.full(len(pts), x), pts, ls="none", marker="o", ms=2.6, mfc="white",
-                        mec="#222222", mew=0.6, zorder=5)
-                top = max([top] + list(pts))
-        for i, (b, val) in enumerate(zip(bars, v)):
-            if np.isfinite(val):
-                hi = shown[i] + (err[i] if err is not None and not cut[i] else 0.0)
-                text = f"{val:.0f}" if val >= 10 else f"{val:.1f}"
-                ax.annotate(text + (" ↑" if cut[i] else ""), (b.get_x() + b.get_width() / 2, hi),
-                            textcoords="offset points", xytext=(0, 2), ha="center", fontsize=6.5,
-                            fontweight="bold" if cut[i] else "normal")
-                top = max(top, hi)
-    ax.set_xticks(np.arange(len(axes_names)), [a if a != "3d" else "3-D" for a in axes_names])
-    ax.set_ylim(0, top * 1.15 if top > 0 else 1)
-    ax.grid(axis="x", visible=False)
-    if cap is not None:
-        ax.text(0.99, 0.99, "hatched bars are cut; their value is printed", transform=ax.transAxes,
-                ha="right", va="top", fontsize=6.5, color="#555555")
-    return [Patch(facecolor=colour(nm), label=_label(lb)) for nm, lb in zip(names, labels)]
-
-
-@_draw
+@report_style
 def metric_bars(data: RunData, ref: str) -> Figure:
     """The paper's Figs. 4, 7, 8: RMSE and maxAE per axis and estimator."""
     key = "axes" if ref != "truth" else "truth"
@@ -617,20 +437,20 @@ def metric_bars(data: RunData, ref: str) -> Figure:
         return meta
     labels = [data.traces[n].label if n in data.traces else str(est[n].get("label", n)) for n in names]
     axes_names = [a for a in ("x", "y", "z") if any(a in est[n][key] for n in names)]
-    fig, axes = _new(10.5, 3.7, 1, 3, margins=(0.75, 0.2, 0.3, 0.8), wspace=0.32)
+    fig, axes = new_figure(10.5, 3.7, 1, 3, margins=(0.75, 0.2, 0.3, 0.8), wspace=0.32)
     for ax, metric in zip(axes[0], ("rmse_m", "maxae_m", "std_m")):
         vals = [{a: (est[n][key].get(a, {}).get(metric) * 1e6 if est[n][key].get(a, {}).get(metric)
                      is not None else None) for a in axes_names} for n in names]
-        handles = _bar_panel(ax, names, labels, axes_names, vals)
-        ax.set_title(_METRIC_TITLE[metric])
-        ax.set_ylabel(f"{_METRIC_TITLE[metric]} (µm)")
+        handles = bar_panel(ax, names, labels, axes_names, vals)
+        ax.set_title(METRIC_TITLE[metric])
+        ax.set_ylabel(f"{METRIC_TITLE[metric]} (µm)")
     fig.legend(handles=handles, loc="lower center", ncol=min(6, len(names)), bbox_to_anchor=(0.5, 0.0))
-    meta.png = _png(fig)
+    meta.png = encode_png(fig)
     meta.caption = f"From metrics.json: per axis of the base frame, against the {ref}."
     return meta
 
 
-@_draw
+@report_style
 def nis_figure(data: RunData) -> Figure:
     """Normalised innovation squared per sensor update, with the band of a consistent filter."""
     meta = Figure("nis", "Filter consistency: NIS per sensor")
@@ -638,7 +458,7 @@ def nis_figure(data: RunData) -> Figure:
     if not rows:
         meta.reason = "No estimator wrote NIS diagnostics (nis_* columns)."
         return meta
-    fig, axes = _new(10.5, 1.9 * len(rows) + 0.6, len(rows), 1, margins=(0.8, 1.95, 0.3, 0.5),
+    fig, axes = new_figure(10.5, 1.9 * len(rows) + 0.6, len(rows), 1, margins=(0.8, 1.95, 0.3, 0.5),
                      hspace=0.45, sharex=True)
     for ax, (name, sensor, t, v) in zip(axes[:, 0], rows):
         dof = data.estimators[name].meta.get("nis_dof_used", {}).get(sensor, 0)
@@ -654,48 +474,48 @@ def nis_figure(data: RunData) -> Figure:
             ax.axhline(dof, color="#2ca02c", lw=0.8, ls="--", label=f"expected mean = {dof}")
         ax.set_yscale("log")
         ax.set_ylabel("NIS")
-        ax.set_title(f"{_label(data.traces[name].label)}, {_label(sensor)} updates"
+        ax.set_title(f"{safe_label(data.traces[name].label)}, {safe_label(sensor)} updates"
                      + (f" ({dof} components)" if dof else " (dof unknown: no band)"), loc="left")
         ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0))
         _shade_standstill(ax, data)
     axes[-1, 0].set_xlabel("time since the first robot sample (s)")
-    meta.png = _png(fig)
+    meta.png = encode_png(fig)
     meta.caption = ("Normalised innovation squared of each update (dots) and its 1 s moving mean. A "
                     "consistent filter keeps the mean inside the green band around the number of "
                     "measured components (dof); above it the filter is over-confident.")
     return meta
 
 
-@_draw
+@report_style
 def streams_figure(data: RunData) -> Figure:
     """The sensor streams on the reference clock."""
     meta = Figure("streams", "Sensor streams")
     if not data.streams:
         meta.reason = "No streams/ or aligned/ tables in the run."
         return meta
-    fig, axes = _new(10.5, 1.9 * len(data.streams) + 0.5, len(data.streams), 1,
+    fig, axes = new_figure(10.5, 1.9 * len(data.streams) + 0.5, len(data.streams), 1,
                      margins=(0.8, 0.2, 0.3, 0.5), hspace=0.5,
                      sharex=all(p.clock == "reference" for p in data.streams))
     cmap = matplotlib.colormaps["tab10"]
-    columns = _column_points(fig, axes[0, 0])
+    columns = column_points(fig, axes[0, 0])
     for ax, p in zip(axes[:, 0], data.streams):
         for k, (label, v) in enumerate(p.columns.items()):
             keep = analysis.minmax_indices(v, columns)     # spikes stay visible
-            t, y = _gapped(p.t[keep], np.asarray(v, dtype=float)[keep])
-            ax.plot(t, y, lw=0.8, color=cmap(k % 10), label=_label(label))
+            t, y = break_at_gaps(p.t[keep], np.asarray(v, dtype=float)[keep])
+            ax.plot(t, y, lw=0.8, color=cmap(k % 10), label=safe_label(label))
         if p.key == "tracker":
             lost = ~np.all(np.isfinite(np.column_stack(list(p.columns.values()))), axis=1)
             if lost.any():
                 edges = np.flatnonzero(np.diff(np.concatenate([[0], lost.astype(int), [0]]))).reshape(-1, 2)
                 for a, b in edges:
                     ax.axvspan(p.t[a], p.t[min(b, len(p.t) - 1)], color=ARROW, alpha=0.15, lw=0)
-        ax.set_title(_label(p.title, max_len=120), loc="left")
+        ax.set_title(safe_label(p.title, max_len=120), loc="left")
         ax.set_ylabel(p.unit)
         ax.legend(loc="upper right", ncol=len(p.columns))
     clock = ("time since the first robot sample (s), reference clock"
              if data.streams[0].clock == "reference" else "time since each stream's first sample (s), device clock")
     axes[-1, 0].set_xlabel(clock)
-    meta.png = _png(fig)
+    meta.png = encode_png(fig)
     meta.caption = ("What each sensor recorded, on the reference clock after alignment (timing.json). "
                     "Red bands on the tracker: beam dropouts.")
     return meta
@@ -712,157 +532,3 @@ def run_figures(data: RunData) -> list[Figure]:
         out.append(metric_bars(data, "truth"))
     out += [nis_figure(data), streams_figure(data)]
     return out
-
-
-# --------------------------------------------------------------------------- campaign figures
-@_draw
-def group_bars(group, ref: str = "tracker") -> Figure:
-    """RMSE and maxAE per axis for one path and feed, mean over repetitions with their spread."""
-    meta = Figure(f"bars_{group.file_key}", f"{group.title}: RMSE and maxAE over {len(group.runs)} repetition(s)")
-    names = [n for n in group.estimators if group.stats.get(ref, {}).get(n)]
-    if not names:
-        meta.reason = f"No metrics against the {ref} in this group."
-        return meta
-    axes_names = ["x", "y", "z"]          # z is not in the paper's figures: its tick says so
-    fig, axes = _new(9.5, 3.4, 1, 2, margins=(0.75, 1.5, 0.3, 0.6), wspace=0.28)
-    for ax, metric in zip(axes[0], ("rmse_m", "maxae_m")):
-        vals, spread, pts = [], [], []
-        for n in names:
-            v, s, p = {}, {}, {}
-            for a in axes_names:
-                st = group.stat(ref, n, a, metric)
-                v[a] = st.mean * 1e6 if st else None
-                s[a] = st.std * 1e6 if st and st.std is not None else None
-                p[a] = [x * 1e6 for x in st.values] if st else []
-            vals.append(v), spread.append(s), pts.append(p)
-        handles = _bar_panel(ax, names, names, axes_names, vals, spread, pts)
-        ax.set_xticks(np.arange(len(axes_names)), ["x", "y", "z\n(not in the paper)"])
-        ax.set_title(_METRIC_TITLE[metric])
-        ax.set_ylabel(f"{_METRIC_TITLE[metric]} (µm)")
-    axes[0, 1].legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    meta.png = _png(fig)
-    meta.caption = ("Bars: mean over repetitions; whiskers: ±1 standard deviation over repetitions; "
-                    f"dots: each repetition. Against the {ref}. z is not in the paper's figures.")
-    return meta
-
-
-@_draw
-def campaign_overview(agg, ref: str = "tracker") -> Figure:
-    """Std per axis and improvement over RPD for every path and feed."""
-    meta = Figure("overview", "Every path and feed: error Std per axis and improvement over RPD")
-    groups = [g for g in agg.groups if g.stats.get(ref)]
-    names = agg.estimators
-    if not groups or not names:
-        meta.reason = f"No run has metrics against the {ref}."
-        return meta
-    others = [n for n in names if n != "rpd"]
-    ncols = 3 if others and any("rpd" in g.estimators for g in groups) else 2
-    fig, axes = _new(3.5 * ncols + 1.5, 3.9, 1, ncols, margins=(0.75, 1.5, 0.3, 0.75), wspace=0.35)
-    width = 0.8 / max(len(names), 1)
-    xs = np.arange(len(groups))
-    for ax, axis in zip(axes[0][:2], ("x", "y")):
-        top = 0.0
-        for k, n in enumerate(names):
-            st = [g.stat(ref, n, axis, "std_m") for g in groups]
-            m = np.array([s.mean * 1e6 if s else np.nan for s in st])
-            e = np.array([s.std * 1e6 if s and s.std is not None else np.nan for s in st])  # none for n = 1
-            ax.bar(xs + (k - (len(names) - 1) / 2) * width, m, width * 0.92,
-                   yerr=e if np.isfinite(e).any() else None, capsize=2,
-                   color=colour(n), label=_label(n), error_kw={"lw": 0.8})
-            top = max(top, np.nanmax(m + np.nan_to_num(e)) if np.isfinite(m).any() else 0)
-        ax.set_xticks(xs, [g.title.replace(" at ", "\n") for g in groups], fontsize=7.5)
-        ax.set_ylabel(f"Std of the {axis} error (µm)")
-        ax.set_title(f"Std, {axis} axis (the paper's Tables 4–6)")
-        ax.set_ylim(0, top * 1.12 if top > 0 else 1)
-        ax.grid(axis="x", visible=False)
-    if ncols == 3:
-        ax = axes[0][2]
-        w2 = 0.8 / max(len(others), 1)
-        floor = -100.0  # below -100 % (an estimator more than twice RPD's error) the bar is cut
-        lowest = 0.0
-        for k, n in enumerate(others):
-            imp = np.array([g.improvement(ref, n, "3d", "rmse_m") if g.improvement(ref, n, "3d", "rmse_m")
-                            is not None else np.nan for g in groups])
-            shown = np.maximum(imp, floor)
-            x = xs + (k - (len(others) - 1) / 2) * w2
-            bars = ax.bar(x, shown, w2 * 0.92, color=colour(n), label=_label(n))
-            for b, v, sv in zip(bars, imp, shown):
-                if not np.isfinite(v):
-                    continue
-                lowest = min(lowest, sv)
-                if v < floor:
-                    b.set_hatch("///")
-                    b.set_edgecolor("white")
-                ax.annotate(f"{v:+.0f}", (b.get_x() + b.get_width() / 2, sv), textcoords="offset points",
-                            xytext=(0, 2 if sv >= 0 else -8), ha="center", fontsize=6.5,
-                            fontweight="bold" if v < floor else "normal")
-        ax.axhline(0, color="#333333", lw=0.8)
-        lo, hi = ax.get_ylim()
-        ax.set_ylim(min(lo, lowest * 1.12), max(hi, 5.0))
-        ax.set_xticks(xs, [g.title.replace(" at ", "\n") for g in groups], fontsize=7.5)
-        ax.set_ylabel("3-D RMSE lower than RPD by (%)")
-        ax.set_title("Improvement over RPD (+ = better)")
-        ax.grid(axis="x", visible=False)
-    axes[0, -1].legend(*axes[0, 0].get_legend_handles_labels(), loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    meta.png = _png(fig)
-    meta.caption = ("Std: mean over repetitions, whiskers ±1 standard deviation over repetitions. "
-                    "Improvement: 100 × (RPD − estimator) / RPD of the repetition means of the 3-D RMSE.")
-    return meta
-
-
-def campaign_figures(agg) -> list[Figure]:
-    """The campaign report's figures: the overview, then one bar chart per path and feed."""
-    return [campaign_overview(agg)] + [group_bars(g) for g in agg.groups]
-
-
-@_draw
-def sweep_figure(series, index: int) -> Figure:
-    """Each estimator's error and each fused estimator's marginal gain against one swept
-    parameter: dots are repetitions, the line their mean, whiskers ±1 std."""
-    title = f"{series.key}: {series.metric.removesuffix('_m').upper()} (3-D) against the {series.reference}"
-    meta = Figure(f"sweep_{index:02d}", title)
-    def number(v):
-        return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-    # a vector value (per-axis noise) is placed at the mean of its components
-    vector = all(isinstance(v, list) and v and all(number(c) for c in v) for v in series.x)
-    numeric = vector or all(number(v) for v in series.x)
-    if not series.x or not any(any(p) for p in series.errors.values()):
-        meta.reason = "No scored run at any value of this parameter."
-        return meta
-    if vector:
-        xs = np.array([np.mean(v) for v in series.x], float)
-    else:
-        xs = np.asarray(series.x, float) if numeric else np.arange(len(series.x), dtype=float)
-    fig, axes = _new(10.5, 3.6, 1, 2, margins=(0.75, 1.6, 0.3, 0.55), wspace=0.3)
-    for ax, data, ylabel in ((axes[0, 0], series.errors, "error (µm)"),
-                             (axes[0, 1], series.gains, "marginal gain of the fusion (µm)")):
-        for name, per_point in data.items():
-            if not any(per_point):
-                continue
-            st = {"color": colour(name)}
-            mean = np.array([np.mean(p) * 1e6 if p else np.nan for p in per_point])
-            sd = np.array([np.std(p, ddof=1) * 1e6 if len(p) > 1 else 0.0 for p in per_point])
-            ax.errorbar(xs, mean, yerr=sd, color=st.get("color"), label=_label(name), capsize=3, lw=1.2)
-            for x, p in zip(xs, per_point):
-                ax.plot([x] * len(p), np.asarray(p) * 1e6, "o", ms=2.5, color=st.get("color"), alpha=0.6)
-        if data is series.gains:
-            ax.axhline(0.0, color="0.5", lw=0.8, ls="--")
-        ax.set_xlabel(series.key + (" (mean of the components)" if vector else ""))
-        ax.set_ylabel(ylabel)
-        if data is series.errors:
-            lo = min((min(p) for per in data.values() for p in per if p), default=0.0)
-            hi = max((max(p) for per in data.values() for p in per if p), default=0.0)
-            if lo > 0 and hi / lo > 10:   # RPD beside calibrated estimators: a log axis shows both
-                ax.set_yscale("log")
-        if not numeric:
-            ax.set_xticks(xs, [str(v) for v in series.x])
-        elif np.all(xs > 0) and xs.max() / xs.min() >= 10:
-            ax.set_xscale("log")
-    handles, labels = axes[0, 0].get_legend_handles_labels()
-    axes[0, 1].legend(handles, labels, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    meta.png = _png(fig)
-    meta.caption = ("Left: each estimator's error; right: each fused estimator's error below the best non-fused "
-                    "estimator with the same calibration (positive = the fusion pays off). Dots: repetitions; "
-                    "line: their mean; whiskers: ±1 standard deviation over the repetitions.")
-    return meta

@@ -1,0 +1,195 @@
+"""What every report figure shares: the Figure record, matplotlib's Agg canvas with fixed
+margins and the report's rcParams, the indexed-colour PNG, line decimation helpers and
+grouped metric bars. No pyplot state. Sizes in inches at ``DPI``; bar values in µm.
+Colours come from ``fusionctl.report.model.colour`` so a source looks the same everywhere.
+"""
+
+from __future__ import annotations
+
+import base64
+import functools
+import io
+from dataclasses import dataclass
+
+import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure as MplFigure
+from matplotlib.patches import Patch
+from PIL import Image
+
+from fusionctl.report.model import colour
+
+DPI = 110
+PNG_COLOURS = 256         # palette of the PNGs (see encode_png)
+RC = {
+    "font.size": 8.5, "axes.titlesize": 9.5, "axes.labelsize": 8.5, "legend.fontsize": 8,
+    "xtick.labelsize": 8, "ytick.labelsize": 8, "axes.grid": True, "grid.alpha": 0.3,
+    "grid.linewidth": 0.6, "axes.spines.top": False, "axes.spines.right": False,
+    "legend.frameon": False, "lines.solid_capstyle": "round", "axes.formatter.useoffset": False,
+    "figure.facecolor": "white", "savefig.facecolor": "white", "path.simplify": True,
+    "path.simplify_threshold": 0.5,   # px: invisible, and a fifth less drawing time
+    "axes.titley": 1.0,   # titles at the top edge: no tight-bbox pass per axes to place them
+}
+
+
+@dataclass
+class Figure:
+    """A figure of the report: ``png`` is None when it could not be drawn (see ``reason``)."""
+
+    id: str
+    title: str
+    caption: str = ""
+    png: bytes | None = None
+    reason: str = ""
+    sources: tuple[str, ...] = ()     # the traces drawn (tracker, estimate names), where it matters
+
+    @property
+    def data_uri(self) -> str:
+        return "data:image/png;base64," + base64.b64encode(self.png or b"").decode("ascii")
+
+
+def safe_label(text: str, max_len: int = 28) -> str:
+    """A user string made safe for matplotlib: no mathtext, not hidden as a '_' legend entry,
+    at most ``max_len`` characters (legends sit in fixed margins)."""
+    text = str(text)
+    if len(text) > max_len:
+        text = text[: max_len - 1] + "…"
+    text = text.replace("$", r"\$")
+    return " " + text if text.startswith("_") else text
+
+
+def new_figure(w: float, h: float, nrows: int = 1, ncols: int = 1, *,
+         margins: tuple[float, float, float, float] = (0.8, 0.25, 0.35, 0.55),
+         wspace: float = 0.25, hspace: float = 0.3, **kw):
+    """A figure of w x h inches with fixed margins (left, right, top, bottom in inches).
+
+    Fixed margins instead of matplotlib's constrained layout: the layout pass costs about
+    a third of the drawing time, and the report draws ten figures per run.
+    """
+    fig = MplFigure(figsize=(w, h), dpi=DPI)
+    FigureCanvasAgg(fig)
+    left, right, top, bottom = margins
+    fig.subplots_adjust(left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h,
+                        wspace=wspace, hspace=hspace)
+    axes = fig.subplots(nrows, ncols, squeeze=False, **kw)
+    return fig, axes
+
+
+def encode_png(fig: MplFigure) -> bytes:
+    """The figure drawn once on its Agg canvas, as an indexed-colour PNG.
+
+    The canvas is encoded directly (``savefig`` would draw the figure again) and reduced to
+    at most 256 colours: line art on white loses nothing visible, and the PNG is a third of
+    the size of the RGBA one (the page embeds every figure) and faster to compress.
+    """
+    canvas = fig.canvas
+    canvas.draw()
+    rgb = Image.frombuffer("RGBA", canvas.get_width_height(), canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
+    rgb = rgb.convert("RGB")
+    indexed = rgb.quantize(PNG_COLOURS, method=Image.Quantize.FASTOCTREE)
+    # The octree averages each bucket, so the background would come out light grey: give the
+    # background's entry the exact face colour back (the corner pixel is always background).
+    palette = indexed.getpalette()
+    k = indexed.getpixel((0, 0))
+    palette[3 * k: 3 * k + 3] = rgb.getpixel((0, 0))
+    indexed.putpalette(palette)
+    buf = io.BytesIO()
+    indexed.save(buf, format="png", compress_level=6)
+    return buf.getvalue()
+
+
+def report_style(fn):
+    """Run a drawing function under the report's rcParams."""
+    @functools.wraps(fn)
+    def wrapper(*a, **kw):
+        with matplotlib.rc_context(RC):
+            return fn(*a, **kw)
+    return wrapper
+
+
+def column_points(fig: MplFigure, ax) -> int:
+    """Points a time-series line needs on ``ax``: a minimum and a maximum per pixel column
+    (``analysis.minmax_indices``), so decimating to it changes nothing visible."""
+    return max(2, 2 * round(ax.get_position().width * fig.get_figwidth() * DPI))
+
+
+def break_at_gaps(t: np.ndarray, *ys: np.ndarray):
+    """Insert NaN where samples are missing (gap > 3 median steps) so lines do not bridge gaps."""
+    t = np.asarray(t, dtype=float)
+    if len(t) < 3:
+        return (t, *ys)
+    dt = np.diff(t)
+    gap = np.flatnonzero(dt > 3 * np.median(dt))
+    if len(gap) == 0:
+        return (t, *ys)
+    t2 = np.insert(t, gap + 1, np.nan)
+    return (t2, *(np.insert(np.asarray(y, dtype=float), gap + 1, np.nan, axis=0) for y in ys))
+
+
+METRIC_TITLE = {"rmse_m": "RMSE", "maxae_m": "maxAE", "std_m": "Std", "mean_m": "mean"}
+
+
+def outlier_cap(per_bar_max: list[float]) -> float | None:
+    """A y-limit that keeps small bars readable when some estimators dwarf the rest (FK's
+    millimetre kinematic error beside micrometre fusion errors): 2.2 x the tallest of the
+    rest, when the next taller is more than 6 x that; None when nothing stands out.
+    ``per_bar_max`` is the tallest bar of each estimator."""
+    vals = sorted(v for v in per_bar_max if np.isfinite(v) and v > 0)
+    if len(vals) < 2 or vals[-1] <= 6 * vals[-2]:
+        return None
+    i = len(vals) - 1
+    while i > 0 and vals[i] > 6 * vals[i - 1]:
+        i -= 1
+    return 2.2 * vals[i] if i < len(vals) - 1 else None
+
+
+def bar_panel(ax, names, labels, axes_names, values, spread=None, points=None) -> list:
+    """Grouped bars: one group per axis, one bar per estimator; values in µm. Bars beyond the
+    outlier cap are cut at the cap, hatched, and labelled with their value. Returns legend
+    handles (plain colour patches, whatever the hatching)."""
+    n = len(names)
+    width = 0.8 / max(n, 1)
+    tops = []  # the tallest bar of each estimator
+    for k in range(n):
+        t = [values[k][a] + ((spread[k].get(a) or 0.0) if spread is not None else 0.0)
+             for a in axes_names if values[k].get(a) is not None]
+        tops.append(max(t) if t else np.nan)
+    cap = outlier_cap(tops)
+    top = 0.0
+    for k, name in enumerate(names):
+        xs = np.arange(len(axes_names)) + (k - (n - 1) / 2) * width
+        v = np.array([values[k][a] if values[k].get(a) is not None else np.nan for a in axes_names])
+        err = None
+        if spread is not None and any(spread[k].get(a) is not None for a in axes_names):
+            err = np.array([spread[k].get(a) if spread[k].get(a) is not None else 0.0 for a in axes_names])
+        shown = np.minimum(v, cap) if cap is not None else v
+        cut = (v > cap) if cap is not None else np.zeros(len(v), dtype=bool)
+        bars = ax.bar(xs, shown, width * 0.92, color=colour(name),
+                      yerr=np.where(cut, 0.0, err) if err is not None else None,
+                      capsize=2.5 if err is not None else 0, error_kw={"lw": 0.8, "ecolor": "#333"})
+        for b, c in zip(bars, cut):
+            if c:
+                b.set_hatch("///")
+                b.set_edgecolor("white")
+        if points is not None:
+            for x, a, c in zip(xs, axes_names, cut):
+                pts = [p for p in (points[k].get(a) or []) if not c]
+                ax.plot(np.full(len(pts), x), pts, ls="none", marker="o", ms=2.6, mfc="white",
+                        mec="#222222", mew=0.6, zorder=5)
+                top = max([top] + list(pts))
+        for i, (b, val) in enumerate(zip(bars, v)):
+            if np.isfinite(val):
+                hi = shown[i] + (err[i] if err is not None and not cut[i] else 0.0)
+                text = f"{val:.0f}" if val >= 10 else f"{val:.1f}"
+                ax.annotate(text + (" ↑" if cut[i] else ""), (b.get_x() + b.get_width() / 2, hi),
+                            textcoords="offset points", xytext=(0, 2), ha="center", fontsize=6.5,
+                            fontweight="bold" if cut[i] else "normal")
+                top = max(top, hi)
+    ax.set_xticks(np.arange(len(axes_names)), [a if a != "3d" else "3-D" for a in axes_names])
+    ax.set_ylim(0, top * 1.15 if top > 0 else 1)
+    ax.grid(axis="x", visible=False)
+    if cap is not None:
+        ax.text(0.99, 0.99, "hatched bars are cut; their value is printed", transform=ax.transAxes,
+                ha="right", va="top", fontsize=6.5, color="#555555")
+    return [Patch(facecolor=colour(nm), label=safe_label(lb)) for nm, lb in zip(names, labels)]
