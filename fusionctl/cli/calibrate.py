@@ -7,7 +7,8 @@ import json
 import click
 
 from fusionctl.cli._common import run_dirs_argument
-from fusionctl.core.identification import MAX_BOUNDS_SCALE, MAX_CONDITION
+from fusionctl.core.calibration_parameters import MAX_BOUNDS_SCALE
+from fusionctl.core.identification import MAX_CONDITION
 from fusionctl.errors import ConfigError
 from fusionctl.stages.calibrate import (VALIDATE_REGISTRATION, calibrate_runs, fitted_parameters,
                                         nominal_baseline_text)

@@ -160,10 +160,11 @@ def load_calibration(path: str | Path, *, robot: str | None = None) -> Calibrati
 
 def check_plausible(cal: Calibration, path: Path | None = None) -> None:
     """Refuse (ConfigError naming the key) values no robot has: beyond the widest bounds
-    `fusionctl calibrate` may write (core.identification.BOUNDS x MAX_BOUNDS_SCALE), or a
+    `fusionctl calibrate` may write (core.calibration_parameters.BOUNDS x MAX_BOUNDS_SCALE), or a
     negative compliance. What every calibration file read passes, and what calibrate
     checks before it writes one."""
-    from fusionctl.core.identification import MAX_BOUNDS_SCALE, bound_violations, calibration_values, parameter_kind
+    from fusionctl.core.calibration_parameters import (MAX_BOUNDS_SCALE, bound_violations, calibration_values,
+                                                       parameter_kind)
 
     values = calibration_values(cal)
     bad = bound_violations(values, smr_prior=np.zeros(3), scale=MAX_BOUNDS_SCALE)

@@ -32,9 +32,10 @@ import polars as pl
 
 from fusionctl import __version__
 from fusionctl.core import elastic, metrics
-from fusionctl.core.identification import (MAX_BOUNDS_SCALE, MAX_CONDITION, REGISTRATION_NAMES, TIME_SHIFT,
-                                           GaugeAlignment, IdentificationResult, align_gauge, bound_violations,
-                                           calibration_values, distinct_poses, format_parameter, identify)
+from fusionctl.core.calibration_parameters import (MAX_BOUNDS_SCALE, REGISTRATION_NAMES, TIME_SHIFT, bound_violations,
+                                                   calibration_values, format_parameter)
+from fusionctl.core.identification import (MAX_CONDITION, GaugeAlignment, IdentificationResult, align_gauge,
+                                           distinct_poses, identify)
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.robot import Calibration, RobotSpec, Tool
 from fusionctl.errors import ConfigError, EvaluationError, unknown_choice
@@ -390,7 +391,7 @@ def calibrate_runs(run_dirs: Sequence[str | Path], out: str | Path | None, *, ro
     model to 2 mm / 10 mrad. ``validate`` are held-out runs to score the result on (never
     used in the fit), with the calibration's registration ("reuse") or one refitted on each
     (``validate_registration="refit"``, kinematics fixed; both scores are reported).
-    ``bounds_scale`` widens the physical bounds (``identification.BOUNDS``), ``max_condition``
+    ``bounds_scale`` widens the physical bounds (``calibration_parameters.BOUNDS``), ``max_condition``
     the conditioning accepted.
 
     Raises EvaluationError (nothing written) on too few poses, undetermined or implausible

@@ -7,8 +7,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fusionctl.core.elastic import deflected_angles
-from fusionctl.core.identification import (CalibrationModel, chain_points, identify, parameter_names,
-                                           select_parameters)
+from fusionctl.core.calibration_parameters import parameter_names
+from fusionctl.core.identification import CalibrationModel, chain_points, identify, select_parameters
 from fusionctl.core.kinematics import RobotKinematics, dh_forward
 from fusionctl.core.robot import Calibration
 from fusionctl.errors import EvaluationError

@@ -31,6 +31,7 @@ PKG = ROOT / "fusionctl"
 NOT_SCORING = [*sorted((ROOT / "plugins" / "fusionctl_estimators").glob("*.py")),
                PKG / "estimators.py", PKG / "stages" / "run.py", PKG / "stages" / "ingest.py",
                PKG / "stages" / "noise.py", PKG / "core" / "registration.py", PKG / "core" / "identification.py",
+               PKG / "core" / "calibration_parameters.py",
                PKG / "core" / "elastic.py",
                # ekf_synthetic.py makes test data with its own truth: not a path estimators run on
                *sorted(p for p in (PKG / "core" / "filters").glob("*.py") if p.name != "ekf_synthetic.py"),
