@@ -75,9 +75,9 @@ def _parts_cpu(run_dir: Path, repeats: int) -> dict:
 
 def run(quick: bool = False) -> dict:
     """Time one run report and a campaign report; returns the figures (s, ratios)."""
-    from fusionctl.report.synthetic import write_synthetic_campaign, write_synthetic_run
     from fusionctl.report.campaign_loader import load_campaign
     from fusionctl.report.run_loader import load_run
+    from fusionctl.report.synthetic import write_synthetic_campaign, write_synthetic_run
     from fusionctl.stages.report import report_campaign, report_run
 
     laps = 1 if quick else 5
