@@ -35,7 +35,8 @@ _PAGE_NAMES: contextvars.ContextVar[tuple[str, ...]] = contextvars.ContextVar("f
                                                                               default=())
 
 
-def _family(name: str) -> str | None:
+def estimator_family(name: str) -> str | None:
+    """The built-in estimator a variant name belongs to ("fk-nominal" -> "fk"), else None."""
     for sep in ("-", "_", "+", "."):
         base = name.split(sep, 1)[0]
         if base != name and base in _FAMILY_SHADES:
@@ -48,11 +49,11 @@ def colour(name: str) -> str:
     if name in _FIXED:
         return _FIXED[name]
     names = _PAGE_NAMES.get()
-    fam = _family(name)
+    fam = estimator_family(name)
     if fam is not None:
-        members = sorted(n for n in set(names) | {name} if _family(n) == fam)
+        members = sorted(n for n in set(names) | {name} if estimator_family(n) == fam)
         return _FAMILY_SHADES[fam][members.index(name) % len(_FAMILY_SHADES[fam])]
-    others = sorted(n for n in set(names) | {name} if n not in _FIXED and _family(n) is None)
+    others = sorted(n for n in set(names) | {name} if n not in _FIXED and estimator_family(n) is None)
     if names:
         return _PALETTE[others.index(name) % len(_PALETTE)]
     return _PALETTE[int(hashlib.sha1(name.encode()).hexdigest(), 16) % len(_PALETTE)]
@@ -74,7 +75,7 @@ def estimator_order(names) -> list[str]:
     names = list(dict.fromkeys(names))
 
     def key(n: str):
-        fam = n if n in _ORDER else _family(n)
+        fam = n if n in _ORDER else estimator_family(n)
         return (_ORDER.index(fam) if fam in _ORDER else len(_ORDER), fam or n, n != fam, n)
 
     return sorted(names, key=key)

@@ -17,7 +17,7 @@ from fusionctl.report.drawing import (
     METRIC_TITLE, Figure, bar_panel, break_at_gaps, column_points, encode_png, new_figure,
     report_style, safe_label,
 )
-from fusionctl.report.model import RunData, Trace, _family, colour, estimator_order
+from fusionctl.report.model import RunData, Trace, colour, estimator_family, estimator_order
 
 MAX_LINE_POINTS = 3000    # per line: ~3 per pixel of a 10 in figure (min/max kept where it matters)
 VERTEX_GAP_M = 0.5e-3  # Fig. 9 detail: left out on either side of an interior waypoint
@@ -237,7 +237,7 @@ def _plugin_family(data: RunData, name: str) -> str:
     plugin = est.get("name") if isinstance(est, dict) else None
     if isinstance(plugin, str) and plugin:
         return plugin
-    return _family(name) or name
+    return estimator_family(name) or name
 
 
 @report_style
