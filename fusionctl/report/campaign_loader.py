@@ -136,7 +136,6 @@ def report_is_stale(d: Path) -> bool:
     return any(p.is_file() and p.stat().st_mtime > built for p in inputs)
 
 
-
 def campaign_roles(root: Path, labels) -> dict:
     """What each estimator label of a campaign is (plugin, model), from the pipeline.toml the
     campaign keeps beside its runs; guessed from the labels when that file is missing or unreadable."""

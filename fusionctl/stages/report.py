@@ -56,8 +56,7 @@ def report_run(run_dir: str | Path) -> Path:
     return target / "index.html"
 
 
-
-
+# --------------------------------------------------------------------------- campaigns
 def _report_one(run_dir: Path) -> tuple[Path | None, str]:
     """report_run for a worker process: (index.html, "") or (None, the error's message)."""
     try:
@@ -130,7 +129,6 @@ def report_campaign(root: str | Path, *, runs: str = "stale", jobs: int = 1,
         html = render.render_campaign(camp, agg, figs, attribution=evidence["attribution"],
                                       comparison=evidence["paper"])
     return _write_report_dir(target, html, figs)
-
 
 
 def report_sweep(root: str | Path) -> Path:
