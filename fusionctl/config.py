@@ -1,27 +1,102 @@
 """TOML config files and typed configs: defaults, merging, validation with the key named.
 
-Every config in fusionctl is a frozen dataclass whose fields carry defaults and
-whose ``metadata["unit"]`` / ``metadata["doc"]`` say what they mean. Files and
-``--set key=value`` pairs are merged over the defaults; an unknown key is named with
-the nearest valid one, a wrong type is named with the type expected.
+Every config in fusionctl is a frozen dataclass whose fields are declared with
+:func:`setting`: a default, ``metadata["unit"]`` / ``metadata["doc"]`` saying what it means,
+and optional constraints (bounds, choices). Files and ``--set key=value`` pairs are merged
+over the defaults by :func:`build_config`; an unknown key is named with the nearest valid
+one, a wrong type with the type expected, a value outside its constraints with the range
+or the valid choices.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
+import math
 import re
 import tomllib
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
-from fusionctl.errors import ConfigError, nearest
+from fusionctl.errors import ConfigError, nearest, unknown_choice
 
 T = TypeVar("T")
+
+
+BOUNDS = ("gt", "ge", "lt", "le")
+_DIMENSIONLESS = ("", "1")
+
+
+def setting(default: Any, *, gt: float | None = None, ge: float | None = None, lt: float | None = None,
+            le: float | None = None, choices: Iterable[Any] | None = None, unit: str = "", doc: str = "",
+            **metadata: Any) -> Any:
+    """A config dataclass field: its default, ``unit`` and ``doc``, and the constraints
+    :func:`build_config` checks on a given value (the key named in the error).
+
+    ``gt``/``ge``/``lt``/``le``: bounds of a finite number (of each number of a list);
+    ``choices``: the valid values. None passes every constraint (an optional value left unset).
+    The constraints sit in ``dataclasses.field`` metadata beside ``unit`` and ``doc`` under
+    the keys of :data:`BOUNDS` and ``"choices"``, only when given; further ``metadata``
+    keys (e.g. ``source``) are kept as they are. A list or dict default becomes a factory.
+    """
+    meta: dict[str, Any] = {"unit": unit, "doc": doc, **metadata}
+    for name, bound in zip(BOUNDS, (gt, ge, lt, le)):
+        if bound is not None:
+            meta[name] = bound
+    if choices is not None:
+        meta["choices"] = tuple(choices)
+    if isinstance(default, (list, dict)):
+        return dataclasses.field(default_factory=lambda: copy.deepcopy(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def constraint_error(f: dataclasses.Field, value: Any) -> ConfigError | None:
+    """The ConfigError (naming the key) when ``value`` breaks field ``f``'s constraints, else None."""
+    if value is None:
+        return None
+    meta = f.metadata
+    choices = meta.get("choices")
+    if choices is not None and value not in choices:
+        return unknown_choice(f.name, str(value), [str(c) for c in choices], key=f.name)
+    bounds = {b: meta[b] for b in BOUNDS if b in meta}
+    if not bounds:
+        return None
+    for v in (value if isinstance(value, (list, tuple)) else (value,)):
+        if not _within(v, bounds):
+            unit = meta.get("unit", "")
+            return ConfigError(f"must {_range_phrase(bounds)}"
+                               f"{'' if unit in _DIMENSIONLESS else ' ' + unit}, got {value!r}", key=f.name)
+    return None
+
+
+def check_constraints(cls: type, values: Mapping[str, Any]) -> None:
+    """ConfigError for the first of ``values`` (in field order) that breaks its field's constraints."""
+    for f in dataclasses.fields(cls):
+        if f.name in values:
+            err = constraint_error(f, values[f.name])
+            if err is not None:
+                raise err
+
+
+def _within(v: Any, bounds: Mapping[str, float]) -> bool:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        return False
+    return (("gt" not in bounds or v > bounds["gt"]) and ("ge" not in bounds or v >= bounds["ge"])
+            and ("lt" not in bounds or v < bounds["lt"]) and ("le" not in bounds or v <= bounds["le"]))
+
+
+def _range_phrase(bounds: Mapping[str, float]) -> str:
+    """``lie in [a, b]`` for a closed interval, else ``be a number above a and at most b``."""
+    if set(bounds) == {"ge", "le"}:
+        return f"lie in [{bounds['ge']:g}, {bounds['le']:g}]"
+    low = [f"above {bounds['gt']:g}"] if "gt" in bounds else [f"at least {bounds['ge']:g}"] if "ge" in bounds else []
+    high = [f"below {bounds['lt']:g}"] if "lt" in bounds else [f"at most {bounds['le']:g}"] if "le" in bounds else []
+    return "be a number " + " and ".join(low + high)
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
@@ -103,7 +178,8 @@ def config_hash(obj: Any) -> str:
 
 
 def field_info(cls: type) -> list[dict[str, Any]]:
-    """Name, type, default, unit and doc of every field of a config dataclass."""
+    """Name, type, default, unit and doc of every field of a config dataclass, and its
+    constraints (:func:`setting`) where it has any."""
     out = []
     for f in dataclasses.fields(cls):
         default = f.default if f.default is not dataclasses.MISSING else (
@@ -114,6 +190,7 @@ def field_info(cls: type) -> list[dict[str, Any]]:
             "default": default,
             "unit": f.metadata.get("unit", ""),
             "doc": f.metadata.get("doc", ""),
+            **{k: f.metadata[k] for k in (*BOUNDS, "choices") if k in f.metadata},
         })
     return out
 
@@ -134,7 +211,8 @@ def parse_set_pairs(pairs: list[str] | tuple[str, ...]) -> dict[str, Any]:
 
 
 def build_config(cls: type[T], values: Mapping[str, Any] | None = None, *, source: str = "config") -> T:
-    """Merge ``values`` over the defaults of dataclass ``cls``, checking names and types."""
+    """Merge ``values`` over the defaults of dataclass ``cls``, checking names, types and the
+    fields' constraints (:func:`setting`). ConfigError naming the key; callers add file and line."""
     values = dict(values or {})
     hints = _resolved_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
@@ -145,6 +223,7 @@ def build_config(cls: type[T], values: Mapping[str, Any] | None = None, *, sourc
             tip = f" Did you mean '{hint}'?" if hint else ""
             raise ConfigError(f"unknown key in {source}; valid keys: {', '.join(names)}.{tip}", key=key)
         kwargs[key] = _coerce(value, hints[key], key, source)
+    check_constraints(cls, kwargs)
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:

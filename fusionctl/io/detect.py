@@ -1,57 +1,32 @@
-"""The raw formats fusionctl reads, and which one a file is, told from its content.
+"""Which registered format a raw file is, told from its content, and reading it in that format.
 
-``detect(path)`` looks at the first 64 KiB (or, for a ROS 1 or ROS 2 bag, the storage header);
-run.toml's ``format`` or ``--format DEVICE=FORMAT`` override it.
+``detect(path)`` asks the formats of the ``fusionctl.formats`` entry-point group
+(:mod:`fusionctl.io.formats`) in their priority order: first those that recognise a file or
+folder itself (ROS bags), then, on the first 64 KiB decoded as text, those that recognise
+text. run.toml's ``format`` or ``--format DEVICE=FORMAT`` override it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from fusionctl.config import build_config, key_line
-from fusionctl.errors import ConfigError, DataError, unknown_choice
-from fusionctl.io import optical, poses, rosbag, rtde, text, tracker, xsens
+from fusionctl.errors import ConfigError, DataError
+from fusionctl.io import text
+from fusionctl.io.formats import Format, FormatSet, installed
 from fusionctl.io.stream import Stream
 
 
-@dataclass(frozen=True)
-class Format:
-    """A raw format: the stream kinds it can hold, its reader and the reader's options class."""
-
-    name: str
-    kinds: tuple[str, ...]
-    description: str
-    reader: Callable[[Path, str, dict[str, Any]], Stream]
-    options: type          # the typed [devices.<name>.options] of run.toml (a config dataclass)
-
-
-FORMATS: dict[str, Format] = {f.name: f for f in (
-    Format("rtde", ("robot",), "UR RTDE CSV (official client or SDU ur_rtde)",
-           lambda p, k, o: rtde.read(p, o), rtde.RtdeOptions),
-    Format("xsens", ("imu",), "Xsens MT Manager text export",
-           lambda p, k, o: xsens.read(p, o), xsens.XsensOptions),
-    Format("optical-daq", ("optical",), "optical speed sensor DAQ log (time, distance per sensor)",
-           lambda p, k, o: optical.read(p, o), optical.OpticalOptions),
-    Format("tracker-csv", ("tracker",), "laser tracker timed CSV (Time;X;Y;Z)",
-           lambda p, k, o: tracker.read(p, o, format="tracker-csv"), tracker.TrackerOptions),
-    Format("tracker-points", ("tracker",), "laser tracker point export (id x y z)",
-           lambda p, k, o: tracker.read(p, o, format="tracker-points"), tracker.TrackerOptions),
-    Format("rosbag", ("robot", "imu", "tracker"), "ROS 1 bag, ROS 2 bag or MCAP file (JointState, Imu, PointStamped)",
-           lambda p, k, o: rosbag.read(p, k, o), rosbag.RosbagOptions),
-    Format("ipa-poses", ("poses",), "static pose table, IPA layout (';', decimal commas, UR10 joints, T-Mac pose)",
-           lambda p, k, o: poses.read(p, o, format="ipa-poses"), poses.PoseOptions),
-    Format("pose-csv", ("poses",), "static pose table, columns mapped in run.toml",
-           lambda p, k, o: poses.read(p, o, format="pose-csv"), poses.PoseOptions),
-)}
+def formats() -> FormatSet:
+    """The registered formats (see :func:`fusionctl.io.formats.installed`)."""
+    return installed()
 
 
 def get(name: str, **where) -> Format:
-    if name not in FORMATS:
-        raise unknown_choice("format", name, FORMATS, **where)
-    return FORMATS[name]
+    """The registered format ``name``; ConfigError (naming ``where``: file, key) when unknown
+    or broken."""
+    return installed().get(name, **where)
 
 
 def check_options(fmt: str, device: str, options: dict[str, Any], *, file: str | Path,
@@ -68,29 +43,27 @@ def check_options(fmt: str, device: str, options: dict[str, Any], *, file: str |
 
 
 def detect(path: str | Path) -> str:
-    """The format of the raw file ``path``; DataError when it is none of FORMATS."""
+    """The name of the registered format of the raw file ``path``; DataError when it is none."""
     path = Path(path)
-    if rosbag.is_bag(path):
-        return "rosbag"
-    head = text.read_head(path)
-    content = text.decode_text(path, head)
-    if rtde.looks_like(content):
-        return "rtde"
-    if xsens.looks_like(content):
-        return "xsens"
-    if optical.looks_like(content):
-        return "optical-daq"
-    found = tracker.looks_like(content) or poses.looks_like(content)
-    if found:
-        return found
+    registered = installed()
+    order = registered.ordered()
+    for f in order:
+        if f.looks_like_file is not None and f.looks_like_file(path):
+            return f.name
+    content = text.decode_text(path, text.read_head(path))
+    for f in order:
+        if f.looks_like is not None and f.looks_like(content):
+            return f.name
     first = next((ln for ln in content.splitlines() if ln.strip()), "")
+    broken = "".join(f"; format '{n}' {cause}" for n, cause in sorted(registered.problems.items()))
     raise DataError(f"cannot tell the format from the content (first line {first[:60]!r}); name it in "
-                    f"run.toml [devices.<name>] format = one of {', '.join(FORMATS)}", file=path, line=1)
+                    f"run.toml [devices.<name>] format = one of {', '.join(registered.names())}{broken}",
+                    file=path, line=1)
 
 
 def kinds_of(path: str | Path, fmt: str) -> tuple[str, ...]:
-    """The stream kinds the file holds: one for text formats, those found in a bag."""
-    return tuple(rosbag.kinds_in(path)) if fmt == "rosbag" else FORMATS[fmt].kinds
+    """The stream kinds the file holds: those found in a container such as a bag, else the format's."""
+    return get(fmt).kinds_of(path)
 
 
 def read(path: str | Path, kind: str, fmt: str, options: dict[str, Any] | None = None) -> Stream:
@@ -98,4 +71,4 @@ def read(path: str | Path, kind: str, fmt: str, options: dict[str, Any] | None =
     f = get(fmt)
     if kind not in f.kinds:
         raise DataError(f"format '{fmt}' holds {' or '.join(f.kinds)} data, not '{kind}'", file=path)
-    return f.reader(Path(path), kind, dict(options or {}))
+    return f.read(Path(path), kind, dict(options or {}))

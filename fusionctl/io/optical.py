@@ -27,12 +27,13 @@ from typing import Any, Literal
 import numpy as np
 import polars as pl
 
-from fusionctl.config import build_config
+from fusionctl.config import build_config, setting
 from fusionctl.errors import ConfigError, DataError
 from fusionctl.io import text
+from fusionctl.io.formats import Format
 from fusionctl.io.stream import Stream
 
-FORMAT = "optical-daq"
+NAME = "optical-daq"
 MAX_RATE_HZ = 1e6
 MAX_DISTANCE_M = 1e6         # 1000 km: a day at the sensor's top speed of 10 m/s is 864 km
 _UNITS = {"um": 1e-6, "µm": 1e-6, "mm": 1e-3, "m": 1.0, "nm": 1e-9}
@@ -51,16 +52,10 @@ class OpticalOptions:
         "doc": "distance columns of sensors 1, 2, ... (default: distance<k>_<unit> from the header)"})
     distance_unit: Literal["", "um", "mm", "m", "nm"] = field(default="", metadata={
         "doc": "unit of the distance columns (default: from their names)"})
-    gap_factor: float = field(default=1.5, metadata={
-        "unit": "1", "doc": "an interval longer than this many median intervals is a gap"})
-    min_rate_hz: float = field(default=1.0, metadata={
-        "unit": "Hz", "doc": "a slower median rate means the time column is not in its declared unit"})
-
-    def __post_init__(self) -> None:
-        text.check_option_range(self.gap_factor, "gap_factor", low=1.0, low_open=True,
-                                what=" (a multiple of the median interval)")
-        text.check_option_range(self.min_rate_hz, "min_rate_hz", low=0.0, high=MAX_RATE_HZ, low_open=True,
-                                what=" Hz")
+    gap_factor: float = setting(1.5, gt=1.0, unit="1",
+                                doc="an interval longer than this many median intervals is a gap")
+    min_rate_hz: float = setting(1.0, gt=0.0, le=MAX_RATE_HZ, unit="Hz",
+                                 doc="a slower median rate means the time column is not in its declared unit")
 
 
 def looks_like(head: str) -> bool:
@@ -133,12 +128,12 @@ def read(path: str | Path, options: dict[str, Any] | None = None) -> Stream:
         cols[f"velocity_{k}"] = pl.Series(f"velocity_{k}", central_velocity(t_ns, x, gaps),
                                           dtype=pl.Float64, nan_to_null=True)
     table = pl.DataFrame(cols)
-    report = {"format": FORMAT, "rows_read": d.raw.height, "rows": table.height, "duplicates_dropped": dropped,
+    report = {"format": NAME, "rows_read": d.raw.height, "rows": table.height, "duplicates_dropped": dropped,
               "time_column": tcol, "time_unit": tunit, "distance_columns": dcols, "distance_units": units,
               "rate_hz": round(1e9 / med, 6) if med == med and med > 0 else None,
               "gaps": int(gaps.sum()), "velocity_method": "central differences (numpy.gradient), split at gaps",
               "velocity_null": int(table["velocity_1"].null_count())}
-    return Stream(kind="optical", source=path, format=FORMAT, report=report, table=table, options=asdict(opts))
+    return Stream(kind="optical", source=path, format=NAME, report=report, table=table, options=asdict(opts))
 
 
 def _whole_micrometres(values: pl.DataFrame, columns: list[str], path: Path, first_line: int) -> None:
@@ -163,3 +158,7 @@ def central_velocity(t_ns: np.ndarray, x: np.ndarray, gaps: np.ndarray) -> np.nd
         if b - a >= 2:
             v[a:b] = np.gradient(x[a:b], t[a:b])
     return v
+
+
+FORMAT = Format(NAME, ("optical",), "optical speed sensor DAQ log (time, distance per sensor)", OpticalOptions,
+                read=lambda path, kind, options: read(path, options), looks_like=looks_like, priority=30)

@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 from fusionctl.config import build_config
 from fusionctl.errors import ConfigError, DataError
 from fusionctl.io import text
+from fusionctl.io.formats import Format
 from fusionctl.io.stream import Stream
 
 FORMATS = ("ipa-poses", "pose-csv")
@@ -288,3 +289,12 @@ def rotations(df: pl.DataFrame) -> Rotation | None:
         return None
     w, x, y, z = (df[c].to_numpy() for c in ("quat_w", "quat_x", "quat_y", "quat_z"))
     return Rotation.from_quat(np.c_[x, y, z, w])
+
+
+IPA_FORMAT = Format("ipa-poses", ("poses",),
+                    "static pose table, IPA layout (';', decimal commas, UR10 joints, T-Mac pose)", PoseOptions,
+                    read=lambda path, kind, options: read(path, options, format="ipa-poses"),
+                    looks_like=lambda head: looks_like(head) == "ipa-poses", priority=60)
+# no content sniffing: any delimited table, named in run.toml
+CSV_FORMAT = Format("pose-csv", ("poses",), "static pose table, columns mapped in run.toml", PoseOptions,
+                    read=lambda path, kind, options: read(path, options, format="pose-csv"), priority=70)

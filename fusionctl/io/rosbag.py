@@ -37,9 +37,10 @@ import polars as pl
 
 from fusionctl.config import build_config
 from fusionctl.errors import DataError, FusionError
+from fusionctl.io.formats import Format
 from fusionctl.io.stream import Stream
 
-FORMAT = "rosbag"
+NAME = "rosbag"
 UR_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
              "wrist_1_joint", "wrist_2_joint", "wrist_3_joint")
 MSGTYPES = {"robot": "sensor_msgs/msg/JointState", "imu": "sensor_msgs/msg/Imu",
@@ -179,7 +180,7 @@ def read(path: str | Path, kind: str, options: dict[str, Any] | None = None) -> 
             if found:
                 extra["auxiliary"] = found
     ties = extra.pop("stamp_ties", None)
-    report = {"format": FORMAT, "topic": topic, "msgtype": msgtype, "time_source": opts.time_source,
+    report = {"format": NAME, "topic": topic, "msgtype": msgtype, "time_source": opts.time_source,
               "rows_read": table.height + dropped, "rows": table.height, "duplicates_dropped": dropped, **extra}
     if is_ros1(path):
         report["bag"] = "ros1"
@@ -191,7 +192,7 @@ def read(path: str | Path, kind: str, options: dict[str, Any] | None = None) -> 
             report["rate_hz"] = round((t_ns.size - 1) * 1e9 / float(t_ns[-1] - t_ns[0]), 6)
         else:
             report["rate_hz"] = round(1e9 / float(np.median(np.diff(t_ns))), 6)
-    return Stream(kind=kind, source=path, format=FORMAT, report=report, table=table,
+    return Stream(kind=kind, source=path, format=NAME, report=report, table=table,
                   options=asdict(opts))
 
 
@@ -392,3 +393,9 @@ def _interp_held(ts: np.ndarray, vs: np.ndarray, t: np.ndarray) -> np.ndarray:
         return np.full(t.size, np.nan)
     order = np.argsort(ts, kind="stable")
     return np.interp((t - t[0]) * 1e-9, (ts[order] - t[0]) * 1e-9, vs[order])
+
+
+# a file or folder check: tried before any text is decoded, whatever the priority (which orders listings)
+FORMAT = Format(NAME, ("robot", "imu", "tracker"),
+                "ROS 1 bag, ROS 2 bag or MCAP file (JointState, Imu, PointStamped)", RosbagOptions,
+                read=read, looks_like_file=is_bag, kinds_in=kinds_in, priority=50)

@@ -19,7 +19,7 @@ find the line and column to name.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,13 +27,14 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
-from fusionctl.config import build_config
+from fusionctl.config import build_config, setting
 from fusionctl.errors import DataError
 from fusionctl.io import schemas, text
+from fusionctl.io.formats import Format
 from fusionctl.io.stream import Stream
 
 REQUIRED = ("timestamp",) + tuple(f"actual_q_{i}" for i in range(6))
-FORMAT = "rtde"
+NAME = "rtde"
 # RTDE records at 1 Hz (slowest in practice) to 500 Hz (e-Series); timestamps in ms turn
 # 500 Hz into 0.5 Hz, so the floor sits between that and a jittery 1 Hz log
 RATE_RANGE_HZ = (0.6, 1000.0)
@@ -51,12 +52,8 @@ GENERIC_BOUND = 1e12
 class RtdeOptions:
     """Reader options of ``[devices.robot.options]`` for format ``rtde``."""
 
-    gap_factor: float = field(default=1.5, metadata={
-        "unit": "1", "doc": "an interval longer than this many median intervals counts as a gap"})
-
-    def __post_init__(self) -> None:
-        text.check_option_range(self.gap_factor, "gap_factor", low=1.0, low_open=True,
-                                what=" (a multiple of the median interval)")
+    gap_factor: float = setting(1.5, gt=1.0, unit="1",
+                                doc="an interval longer than this many median intervals counts as a gap")
 
 
 @dataclass(frozen=True)
@@ -126,12 +123,12 @@ def read(path: str | Path, options: dict[str, Any] | None = None) -> Stream:
     if not h.has_data:
         raise DataError("has a header but no data rows", file=path, line=2)
     text.check_complete(path)
-    report: dict[str, Any] = {"format": FORMAT, "dialect": h.dialect, "columns_read": len(h.names)}
+    report: dict[str, Any] = {"format": NAME, "dialect": h.dialect, "columns_read": len(h.names)}
 
     def sink(dest: Path, metadata) -> None:
         _sink(path, h, opts, report, dest, metadata)
 
-    return Stream(kind="robot", source=path, format=FORMAT, options=asdict(opts), report=report,
+    return Stream(kind="robot", source=path, format=NAME, options=asdict(opts), report=report,
                   sink=sink, sink_columns=["t_ns", *h.names[1:]])
 
 
@@ -354,3 +351,7 @@ def locate_error(path: Path, h: Header, exc: Exception | None) -> DataError:
         return err
     detail = str(exc).splitlines()[0] if exc is not None else "unknown reason"
     return DataError(f"cannot parse the file: {detail}", file=path)
+
+
+FORMAT = Format(NAME, ("robot",), "UR RTDE CSV (official client or SDU ur_rtde)", RtdeOptions,
+                read=lambda path, kind, options: read(path, options), looks_like=looks_like, priority=10)

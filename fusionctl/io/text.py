@@ -8,7 +8,6 @@ the column. Line numbers count every line of the file, the header included.
 from __future__ import annotations
 
 import hashlib
-import math
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -16,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from fusionctl.errors import ConfigError, DataError
+from fusionctl.errors import DataError
 
 HEAD_BYTES = 1 << 16
 
@@ -99,20 +98,6 @@ def check_complete(path: str | Path) -> None:
     if not ends_with_newline(path):
         raise DataError("the last line has no line break: the file was cut off while being written "
                         "(delete the incomplete line or export again)", file=path, line=count_lines(path))
-
-
-def check_option_range(value: float | None, key: str, *, low: float, high: float = math.inf,
-                       low_open: bool = False, what: str = "") -> None:
-    """ConfigError (naming ``key``) when a reader option is not a finite number in [low, high]
-    (``low_open``: above low); for the options' ``__post_init__``, so that run.toml's key and
-    line are named before any raw file is read. None passes (an option left unset)."""
-    if value is None:
-        return
-    ok = math.isfinite(value) and (value > low if low_open else value >= low) and value <= high
-    if not ok:
-        bound = (f"above {low:g}" if low_open else f"at least {low:g}") + (f" and at most {high:g}"
-                                                                         if math.isfinite(high) else "")
-        raise ConfigError(f"must be a number {bound}{what}, got {value!r}", key=key)
 
 
 def sniff_delimiter(header: str, candidates: str = "\t;, ") -> str:

@@ -24,9 +24,10 @@ from typing import Any, Literal
 import numpy as np
 import polars as pl
 
-from fusionctl.config import build_config
+from fusionctl.config import build_config, setting
 from fusionctl.errors import ConfigError, DataError
 from fusionctl.io import text
+from fusionctl.io.formats import Format
 from fusionctl.io.stream import Stream
 
 FORMATS = ("tracker-csv", "tracker-points")
@@ -53,22 +54,17 @@ class TrackerOptions:
     id_column: str = field(default="", metadata={"doc": "point name/number column (points preset: the first)"})
     unit: Literal["", "mm", "m", "um"] = field(default="", metadata={
         "doc": "unit of x, y, z (default: from the header, else mm)"})
-    rate_hz: float | None = field(default=None, metadata={
-        "unit": "Hz", "doc": "sample rate, for exports without a time column (t = row / rate)"})
-    min_rate_hz: float = field(default=1.0, metadata={
-        "unit": "Hz", "doc": "timed preset: a slower median rate means the time is not in its declared unit"})
-    min_distance_m: float = field(default=0.1, metadata={
-        "unit": "m", "doc": "the farthest point must be at least this far from the tracker (0: no check)"})
+    rate_hz: float | None = setting(None, ge=1e-3, le=MAX_RATE_HZ, unit="Hz",
+                                    doc="sample rate, for exports without a time column (t = row / rate)")
+    min_rate_hz: float = setting(1.0, gt=0.0, le=MAX_RATE_HZ, unit="Hz",
+                                 doc="timed preset: a slower median rate means the time is not in its declared unit")
+    min_distance_m: float = setting(0.1, ge=0.0, le=MAX_RANGE_M, unit="m",
+                                    doc="the farthest point must be at least this far from the tracker (0: no check)")
 
     def __post_init__(self) -> None:
-        # checks of the values alone, so that run.toml's key is named before any file is read
+        # a check of the value alone, so that run.toml's key is named before any file is read
         if len(self.delimiter.encode()) > 1:
             raise ConfigError(f"a delimiter is one character, got {self.delimiter!r}", key="delimiter")
-        if self.rate_hz is not None and not 1e-3 <= self.rate_hz <= MAX_RATE_HZ:
-            raise ConfigError(f"must lie in [0.001, {MAX_RATE_HZ:g}] Hz, got {self.rate_hz!r}", key="rate_hz")
-        text.check_option_range(self.min_rate_hz, "min_rate_hz", low=0.0, high=MAX_RATE_HZ, low_open=True,
-                                what=" Hz")
-        text.check_option_range(self.min_distance_m, "min_distance_m", low=0.0, high=MAX_RANGE_M, what=" m")
 
 
 def looks_like(head: str) -> str | None:
@@ -200,3 +196,11 @@ def _plausible(p: np.ndarray, lost: np.ndarray, unit: str, xyz: list[str], path:
                 else "check the unit, or set min_distance_m = 0 for a frame centred on the reflector")
         raise DataError(f"every point is within {1e3 * float(dist.max()):.3g} mm of the tracker, which measures "
                         f"from {min_distance_m:g} m on; {hint}", file=path, column=xyz[0])
+
+
+CSV_FORMAT = Format("tracker-csv", ("tracker",), "laser tracker timed CSV (Time;X;Y;Z)", TrackerOptions,
+                    read=lambda path, kind, options: read(path, options, format="tracker-csv"),
+                    looks_like=lambda head: looks_like(head) == "tracker-csv", priority=40)
+POINTS_FORMAT = Format("tracker-points", ("tracker",), "laser tracker point export (id x y z)", TrackerOptions,
+                       read=lambda path, kind, options: read(path, options, format="tracker-points"),
+                       looks_like=lambda head: looks_like(head) == "tracker-points", priority=41)

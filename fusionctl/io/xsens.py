@@ -15,19 +15,20 @@ duplicated packets (dropped) are counted in the report, never hidden.
 from __future__ import annotations
 
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import polars as pl
 
-from fusionctl.config import build_config
+from fusionctl.config import build_config, setting
 from fusionctl.errors import DataError
 from fusionctl.io import text
+from fusionctl.io.formats import Format
 from fusionctl.io.stream import Stream
 
-FORMAT = "xsens"
+NAME = "xsens"
 TICK_NS = 100_000               # SampleTimeFine counts 10 kHz ticks
 PC_MOD = 1 << 16                # PacketCounter is uint16
 STF_MOD = 1 << 32               # SampleTimeFine is uint32
@@ -54,15 +55,11 @@ _DEVICE = re.compile(r"DeviceId\s*:\s*([0-9A-Fa-f]{8})")
 class XsensOptions:
     """Reader options of ``[devices.imu.options]`` for format ``xsens``."""
 
-    rate_hz: float | None = field(default=None, metadata={
-        "unit": "Hz", "doc": "output rate; overrides the header (needed when neither the header "
-                             "nor SampleTimeFine gives it)"})
-    acc_unit: Literal["m/s^2", "g", "mg"] = field(default="m/s^2", metadata={
-        "doc": "unit of Acc_* and FreeAcc_* as exported"})
-    gyr_unit: Literal["rad/s", "deg/s"] = field(default="rad/s", metadata={"doc": "unit of Gyr_* as exported"})
-
-    def __post_init__(self) -> None:
-        text.check_option_range(self.rate_hz, "rate_hz", low=0.0, high=MAX_RATE_HZ, low_open=True, what=" Hz")
+    rate_hz: float | None = setting(None, gt=0.0, le=MAX_RATE_HZ, unit="Hz",
+                                    doc="output rate; overrides the header (needed when neither the header "
+                                        "nor SampleTimeFine gives it)")
+    acc_unit: Literal["m/s^2", "g", "mg"] = setting("m/s^2", doc="unit of Acc_* and FreeAcc_* as exported")
+    gyr_unit: Literal["rad/s", "deg/s"] = setting("rad/s", doc="unit of Gyr_* as exported")
 
 
 def column_name(xsens: str) -> str | None:
@@ -170,7 +167,7 @@ def read(path: str | Path, options: dict[str, Any] | None = None) -> Stream:
     not_exported = [n for n in kept if values[n].fill_nan(None).null_count() == values.height]
     for n in not_exported:
         kept.pop(n)
-    report: dict[str, Any] = {"format": FORMAT, "style": h.style, "device_id": h.device_id,
+    report: dict[str, Any] = {"format": NAME, "style": h.style, "device_id": h.device_id,
                               "rows_read": raw.height, "delimiter": h.delimiter,
                               "columns_dropped": sorted(n for n, c in mapping.items() if c is None),
                               "columns_not_exported": not_exported}
@@ -245,7 +242,7 @@ def read(path: str | Path, options: dict[str, Any] | None = None) -> Stream:
     report["rows"] = table.height
     _check_acc_unit(table, opts, path, first_line, rows)
     _check_ranges(table, {c: n for n, c in kept.items()}, path, first_line, rows)
-    return Stream(kind="imu", source=path, format=FORMAT, options=asdict(opts), report=report, table=table)
+    return Stream(kind="imu", source=path, format=NAME, options=asdict(opts), report=report, table=table)
 
 
 def _rank(c: str) -> int:
@@ -367,3 +364,7 @@ def _check_acc_unit(table: pl.DataFrame, opts: XsensOptions, path: Path, first_l
     i = int(np.argmin(np.abs(norm - mag)))
     raise DataError(f"median specific force is {mag:.3g} m/s^2 with acc_unit = \"{opts.acc_unit}\", but an IMU "
                     f"feels about 1 g (9.81 m/s^2){hint}", file=path, line=first_line + int(rows[i]), column="Acc_X")
+
+
+FORMAT = Format(NAME, ("imu",), "Xsens MT Manager text export", XsensOptions,
+                read=lambda path, kind, options: read(path, options), looks_like=looks_like, priority=20)

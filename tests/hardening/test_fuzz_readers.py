@@ -69,7 +69,7 @@ SEEDS: dict[str, tuple[bytes, str, str, dict]] = {
     "points.txt": (_points(), "tracker", "tracker-points", {"rate_hz": 490.0}),
 }
 BAG = _bag()
-KINDS = {f.name: f.kinds for f in detect.FORMATS.values()}
+KINDS = {f.name: f.kinds for f in detect.formats().ordered()}
 
 # Inputs fuzzing found (kept as explicit examples, so they run every time):
 # a lost leading digit of SampleTimeFine left a gap of 10^9 ticks that the reader listed
@@ -123,7 +123,7 @@ def test_each_reader_on_its_damaged_files(case):
 
 
 @fuzz_settings(150)
-@given(damaged({k: v[0] for k, v in SEEDS.items()}), st.sampled_from(sorted(detect.FORMATS)))
+@given(damaged({k: v[0] for k, v in SEEDS.items()}), st.sampled_from(sorted(KINDS)))
 @example(("rtde_ok.csv", RTDE_NO_HEADER), "optical-daq")
 @example(("xsens_ok.txt", STF_DIGIT_LOST), "xsens")
 def test_any_reader_on_any_damaged_file(case, fmt):
@@ -142,7 +142,7 @@ def test_detection_on_damaged_files(case):
         path.write_bytes(data)
         fmt = only_fusion_errors(lambda: detect.detect(path))
         if fmt is not None:
-            assert fmt in detect.FORMATS
+            assert fmt in KINDS
             kinds = only_fusion_errors(lambda: detect.kinds_of(path, fmt))
             if kinds:
                 _read(data, name, kinds[0], fmt, {"rate_hz": 490.0} if fmt == "tracker-points" else {})
