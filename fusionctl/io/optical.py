@@ -20,7 +20,7 @@ frequency f by sin(2 pi f dt) / (2 pi f dt) (0.9997 at 10 Hz).
 from __future__ import annotations
 
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -45,13 +45,16 @@ _DIST = re.compile(r"^(?:distance|dist|d)_?(\d+)(?:_(um|µm|mm|m|nm)|\s*\[(um|µ
 class OpticalOptions:
     """Reader options of ``[devices.optical.options]`` for format ``optical-daq``."""
 
-    time_column: str = field(default="", metadata={"doc": "time column (default: found from the header)"})
-    time_unit: Literal["", "s", "ms", "us", "ns"] = field(default="", metadata={
-        "doc": "unit of the time column (default: from its name, else s)"})
-    distance_columns: tuple[str, ...] = field(default=(), metadata={
-        "doc": "distance columns of sensors 1, 2, ... (default: distance<k>_<unit> from the header)"})
-    distance_unit: Literal["", "um", "mm", "m", "nm"] = field(default="", metadata={
-        "doc": "unit of the distance columns (default: from their names)"})
+    time_column: str = setting("", doc="time column (default: found from the header)")
+    time_unit: Literal["", "s", "ms", "us", "ns"] = setting("",
+                                                            doc="unit of the time column (default: from its name, "
+                                                                "else s)")
+    distance_columns: tuple[str, ...] = setting((),
+                                                doc="distance columns of sensors 1, 2, ... (default: "
+                                                    "distance<k>_<unit> from the header)")
+    distance_unit: Literal["", "um", "mm", "m", "nm"] = setting("",
+                                                                doc="unit of the distance columns (default: from "
+                                                                    "their names)")
     gap_factor: float = setting(1.5, gt=1.0, unit="1",
                                 doc="an interval longer than this many median intervals is a gap")
     min_rate_hz: float = setting(1.0, gt=0.0, le=MAX_RATE_HZ, unit="Hz",

@@ -22,7 +22,7 @@ the stream's report says so.
 from __future__ import annotations
 
 import re
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
@@ -31,7 +31,7 @@ import numpy as np
 import polars as pl
 from scipy.spatial.transform import Rotation
 
-from fusionctl.config import build_config
+from fusionctl.config import build_config, setting
 from fusionctl.errors import ConfigError, DataError
 from fusionctl.io import text
 from fusionctl.io.formats import Format
@@ -51,24 +51,26 @@ IPA_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist
 class PoseOptions:
     """Reader options of ``[devices.poses.options]`` (format ``pose-csv``; ``ipa-poses`` fills them)."""
 
-    delimiter: str = field(default="", metadata={"doc": "field delimiter (default: sniffed from the header)"})
-    decimal: Literal["", ".", ","] = field(default="", metadata={"doc": "decimal mark (default '.')"})
-    joint_columns: list[str] = field(default_factory=list, metadata={"doc": "the six joint angle columns, base first"})
-    joint_unit: Literal["rad", "deg"] = field(default="rad", metadata={"doc": "unit of the joint angles"})
-    position_columns: list[str] = field(default_factory=list, metadata={"doc": "x, y, z of the point in the tracker frame"})
-    position_unit: Literal["", "mm", "m", "um"] = field(default="", metadata={"doc": "unit of position and its std (required)"})
-    rotation_columns: list[str] = field(default_factory=list, metadata={
-        "doc": "probe orientation: 3 Euler angles, 3 rotation-vector or 4 quaternion (w, x, y, z) columns"})
-    rotation: Literal["euler", "rotvec", "quat"] = field(default="euler", metadata={"doc": "kind of rotation_columns"})
-    euler_sequence: str = field(default="XYZ", metadata={
-        "doc": "scipy axis sequence: upper case intrinsic, lower case extrinsic"})
-    rotation_unit: Literal["deg", "rad"] = field(default="deg", metadata={"doc": "unit of Euler angles / rotation vector"})
-    position_std_columns: list[str] = field(default_factory=list, metadata={"doc": "std of x, y, z (position unit)"})
-    rotation_std_columns: list[str] = field(default_factory=list, metadata={"doc": "std of the 3 angles (rotation unit)"})
-    temperature_column: str = field(default="", metadata={"doc": "temperature column (degC)"})
-    time_column: str = field(default="", metadata={"doc": "time stamp column"})
-    time_format: Literal["yyyymmddHHMMSS", "s", "ms", "us", "ns"] = field(default="yyyymmddHHMMSS", metadata={
-        "doc": "time stamps as yyyymmddHHMMSS (UTC as written) or epoch seconds/ms/us/ns"})
+    delimiter: str = setting("", doc="field delimiter (default: sniffed from the header)")
+    decimal: Literal["", ".", ","] = setting("", doc="decimal mark (default '.')")
+    joint_columns: list[str] = setting([], doc="the six joint angle columns, base first")
+    joint_unit: Literal["rad", "deg"] = setting("rad", doc="unit of the joint angles")
+    position_columns: list[str] = setting([], doc="x, y, z of the point in the tracker frame")
+    position_unit: Literal["", "mm", "m", "um"] = setting("", doc="unit of position and its std (required)")
+    rotation_columns: list[str] = setting([],
+                                          doc="probe orientation: 3 Euler angles, 3 rotation-vector or 4 quaternion "
+                                              "(w, x, y, z) columns")
+    rotation: Literal["euler", "rotvec", "quat"] = setting("euler", doc="kind of rotation_columns")
+    euler_sequence: str = setting("XYZ", doc="scipy axis sequence: upper case intrinsic, lower case extrinsic")
+    rotation_unit: Literal["deg", "rad"] = setting("deg", doc="unit of Euler angles / rotation vector")
+    position_std_columns: list[str] = setting([], doc="std of x, y, z (position unit)")
+    rotation_std_columns: list[str] = setting([], doc="std of the 3 angles (rotation unit)")
+    temperature_column: str = setting("", doc="temperature column (degC)")
+    time_column: str = setting("", doc="time stamp column")
+    time_format: Literal["yyyymmddHHMMSS", "s", "ms", "us", "ns"] = setting("yyyymmddHHMMSS",
+                                                                            doc="time stamps as yyyymmddHHMMSS (UTC "
+                                                                                "as written) or epoch "
+                                                                                "seconds/ms/us/ns")
 
 
 IPA = PoseOptions(delimiter=";", decimal=",", joint_columns=list(IPA_JOINTS), joint_unit="rad",

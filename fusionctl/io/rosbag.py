@@ -28,14 +28,14 @@ steps and counted (``stamp_ties``); the alignment re-times batches (core/latency
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import polars as pl
 
-from fusionctl.config import build_config
+from fusionctl.config import build_config, setting
 from fusionctl.errors import DataError, FusionError
 from fusionctl.io.formats import Format
 from fusionctl.io.stream import Stream
@@ -59,17 +59,20 @@ MAX_RANGE_M = 50.0     # as the tracker exports (io/tracker.py): metres, not mil
 class RosbagOptions:
     """Reader options of ``[devices.<robot|imu>.options]`` for format ``rosbag``."""
 
-    topic: str = field(default="", metadata={"doc": "topic to read (default: the only one of the message type)"})
-    time_source: Literal["header", "log"] = field(default="header", metadata={
-        "doc": "'header': message header stamps; 'log': the bag's receive times"})
-    tool_velocity_topic: str = field(default="/tool_velocity", metadata={
-        "doc": "robot: TwistStamped topic read as actual_TCP_speed_0..5 when the bag has it ('' : never)"})
-    wrench_topic: str = field(default="/wrench", metadata={
-        "doc": "robot: WrenchStamped topic read as actual_TCP_force_0..5 when the bag has it ('' : never)"})
-    temperature_topic: str = field(default="/joint_temperature", metadata={
-        "doc": "robot: sensor_msgs/Temperature topic (frame_id = joint name) read as joint_temperatures_0..5"})
-    frame_id: str = field(default="", metadata={
-        "doc": "tracker: the frame_id every point must carry (default: any, but one for all)"})
+    topic: str = setting("", doc="topic to read (default: the only one of the message type)")
+    time_source: Literal["header", "log"] = setting("header",
+                                                    doc="'header': message header stamps; 'log': the bag's receive "
+                                                        "times")
+    tool_velocity_topic: str = setting("/tool_velocity",
+                                       doc="robot: TwistStamped topic read as actual_TCP_speed_0..5 when the bag has "
+                                           "it ('' : never)")
+    wrench_topic: str = setting("/wrench",
+                                doc="robot: WrenchStamped topic read as actual_TCP_force_0..5 when the bag has it "
+                                    "('' : never)")
+    temperature_topic: str = setting("/joint_temperature",
+                                     doc="robot: sensor_msgs/Temperature topic (frame_id = joint name) read as "
+                                         "joint_temperatures_0..5")
+    frame_id: str = setting("", doc="tracker: the frame_id every point must carry (default: any, but one for all)")
 
 
 def is_bag(path: str | Path) -> bool:

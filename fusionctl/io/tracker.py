@@ -17,7 +17,7 @@ must stay below 50 m; a file in mm declared as m fails here, naming line and col
 from __future__ import annotations
 
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -42,18 +42,17 @@ _NAME = re.compile(r"^\s*([A-Za-z_ ]+?)\s*(?:\[(\w+)\]|\((\w+)\)|_(mm|m|um|s|ms|
 class TrackerOptions:
     """Reader options of ``[devices.tracker.options]``."""
 
-    preset: Literal["", "timed", "points"] = field(default="", metadata={
-        "doc": "'timed' (tracker-csv) or 'points' (tracker-points); default from the format"})
-    delimiter: str = field(default="", metadata={"doc": "field delimiter (default: sniffed)"})
-    time_column: str = field(default="", metadata={"doc": "time column (default: 'Time ...' of the header)"})
-    time_unit: Literal["", "s", "ms", "us", "ns"] = field(default="", metadata={
-        "doc": "default: from the header, else s"})
-    x_column: str = field(default="", metadata={"doc": "default: the header's X column"})
-    y_column: str = field(default="", metadata={"doc": "default: the header's Y column"})
-    z_column: str = field(default="", metadata={"doc": "default: the header's Z column"})
-    id_column: str = field(default="", metadata={"doc": "point name/number column (points preset: the first)"})
-    unit: Literal["", "mm", "m", "um"] = field(default="", metadata={
-        "doc": "unit of x, y, z (default: from the header, else mm)"})
+    preset: Literal["", "timed", "points"] = setting("",
+                                                     doc="'timed' (tracker-csv) or 'points' (tracker-points); "
+                                                         "default from the format")
+    delimiter: str = setting("", doc="field delimiter (default: sniffed)")
+    time_column: str = setting("", doc="time column (default: 'Time ...' of the header)")
+    time_unit: Literal["", "s", "ms", "us", "ns"] = setting("", doc="default: from the header, else s")
+    x_column: str = setting("", doc="default: the header's X column")
+    y_column: str = setting("", doc="default: the header's Y column")
+    z_column: str = setting("", doc="default: the header's Z column")
+    id_column: str = setting("", doc="point name/number column (points preset: the first)")
+    unit: Literal["", "mm", "m", "um"] = setting("", doc="unit of x, y, z (default: from the header, else mm)")
     rate_hz: float | None = setting(None, ge=1e-3, le=MAX_RATE_HZ, unit="Hz",
                                     doc="sample rate, for exports without a time column (t = row / rate)")
     min_rate_hz: float = setting(1.0, gt=0.0, le=MAX_RATE_HZ, unit="Hz",
