@@ -64,14 +64,11 @@ def constraint_error(f: dataclasses.Field, value: Any) -> ConfigError | None:
     if choices is not None and value not in choices:
         return unknown_choice(f.name, str(value), [str(c) for c in choices], key=f.name)
     bounds = {b: meta[b] for b in BOUNDS if b in meta}
-    if not bounds:
+    numbers = value if isinstance(value, (list, tuple)) else (value,)
+    if not bounds or all(_within(v, bounds) for v in numbers):
         return None
-    for v in (value if isinstance(value, (list, tuple)) else (value,)):
-        if not _within(v, bounds):
-            unit = meta.get("unit", "")
-            return ConfigError(f"must {_range_phrase(bounds)}"
-                               f"{'' if unit in _DIMENSIONLESS else ' ' + unit}, got {value!r}", key=f.name)
-    return None
+    shown = list(value) if isinstance(value, (list, tuple)) else value
+    return ConfigError(f"must {_range_phrase(bounds, meta.get('unit', ''))}, got {shown!r}", key=f.name)
 
 
 def check_constraints(cls: type, values: Mapping[str, Any]) -> None:
@@ -90,13 +87,19 @@ def _within(v: Any, bounds: Mapping[str, float]) -> bool:
             and ("lt" not in bounds or v < bounds["lt"]) and ("le" not in bounds or v <= bounds["le"]))
 
 
-def _range_phrase(bounds: Mapping[str, float]) -> str:
-    """``lie in [a, b]`` for a closed interval, else ``be a number above a and at most b``."""
-    if set(bounds) == {"ge", "le"}:
-        return f"lie in [{bounds['ge']:g}, {bounds['le']:g}]"
+def _range_phrase(bounds: Mapping[str, float], unit: str) -> str:
+    """``be positive`` / ``not be negative`` for a lone bound of zero (a sign, no unit), ``lie in
+    [a, b] unit`` for a closed interval, else ``be a number above a and at most b unit``."""
+    if bounds == {"gt": 0}:
+        return "be positive"
+    if bounds == {"ge": 0}:
+        return "not be negative"
+    unit = "" if unit in _DIMENSIONLESS else f" {unit}"
+    if set(bounds) == {"ge", "le"} and bounds["ge"] != 0:
+        return f"lie in [{bounds['ge']:g}, {bounds['le']:g}]{unit}"
     low = [f"above {bounds['gt']:g}"] if "gt" in bounds else [f"at least {bounds['ge']:g}"] if "ge" in bounds else []
     high = [f"below {bounds['lt']:g}"] if "lt" in bounds else [f"at most {bounds['le']:g}"] if "le" in bounds else []
-    return "be a number " + " and ".join(low + high)
+    return "be a number " + " and ".join(low + high) + unit
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:

@@ -19,6 +19,8 @@ class Example:
     side: str = setting("motor", choices=("motor", "output"), doc="which side")
     names: list[str] = setting([], doc="columns")
     plain: int = setting(3, source="stated")
+    count: int = setting(2, gt=0)
+    offset_s: float = setting(1.0, ge=0.0, le=5.0, unit="s")
 
 
 def error_of(**values) -> ConfigError:
@@ -38,7 +40,9 @@ def test_defaults_and_values_inside_the_constraints_pass():
     ({"rate_hz": float("nan")}, "rate_hz", "must be a number above 0 and at most 1000 Hz, got nan"),
     ({"window_s": 20.0}, "window_s", "must lie in [0.1, 10] s, got 20.0"),
     ({"factor": 1.0}, "factor", "must be a number above 1, got 1.0"),          # unit "1" is not spelt out
-    ({"noise": [1.0, -2.0]}, "noise", "must be a number at least 0, got (1.0, -2.0)"),
+    ({"noise": [1.0, -2.0]}, "noise", "must not be negative, got [1.0, -2.0]"),    # a lone 0: a sign
+    ({"count": 0}, "count", "must be positive, got 0"),
+    ({"offset_s": 6.0}, "offset_s", "must be a number at least 0 and at most 5 s, got 6.0"),
     ({"side": "outpt"}, "side", "unknown side 'outpt'; valid choices: motor, output. Did you mean 'output'?"),
 ])
 def test_a_broken_constraint_names_the_key(values, key, message):
