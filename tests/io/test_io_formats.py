@@ -122,7 +122,7 @@ def test_a_third_party_format_is_detected_read_and_its_options_checked(with_entr
     with pytest.raises(ConfigError) as exc:
         detect.check_options("greet", "tracker", {"rate_hz": -1.0}, file="run.toml", text=run_toml)
     assert (exc.value.key, exc.value.line) == ("devices.tracker.options.rate_hz", 4)
-    assert exc.value.message == "must be a number above 0 Hz, got -1.0"
+    assert exc.value.message == "must be positive, got -1.0"
 
 
 def test_priority_decides_between_formats_that_both_recognise_a_file(with_entry_points, tmp_path):
