@@ -26,6 +26,7 @@ from typing import Any
 from fusionctl.config import build_config, load_toml
 from fusionctl.core.paths import PATH_NAMES
 from fusionctl.errors import ConfigError, nearest, unknown_choice
+from fusionctl.robots import load_robot, load_tool
 from fusionctl.sim.parameters import (
     ARCMIN,
     ENCODER_SIDES,
@@ -204,8 +205,6 @@ def parse_simulate(doc: dict[str, Any], *, file: str | Path | None = None, seed:
 
     ``seed`` overrides ``simulate.seed``. Errors are ConfigError naming the file and key.
     """
-    from fusionctl.robots import load_robot, load_tool
-
     sim = doc.get("simulate")
     if sim is None:
         raise ConfigError("has no [simulate] table; add one with [[simulate.runs]] entries.", file=file)

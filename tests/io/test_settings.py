@@ -67,3 +67,24 @@ def test_metadata_keys_are_those_of_unit_and_doc_plus_constraints_only_when_give
 def test_a_list_default_is_not_shared():
     a, b = Example(), Example()
     assert a.names == [] and a.names is not b.names
+
+
+def _simulate(section: str, values: dict) -> dict:
+    return {"simulate": {"runs": [{"path": "triangle", "feed_mm_s": 150.0}], section: values}}
+
+
+def test_simulator_parameters_declare_their_ranges_as_constraints():
+    from fusionctl.sim import parameters, spec
+
+    assert spec.SECTIONS is parameters.SECTIONS and spec.HeldOutConfig is parameters.HeldOutConfig
+    meta = {f.name: f.metadata for f in fields(parameters.ClockConfig)}
+    assert (meta["offset_max_s"]["ge"], meta["offset_max_s"]["le"], meta["offset_max_s"]["unit"]) == (0.0, 5.0, "s")
+    with pytest.raises(ConfigError) as exc:
+        spec.parse_simulate(_simulate("clocks", {"offset_max_s": 9.0}), file="p.toml")
+    assert (exc.value.file, exc.value.key) == ("p.toml", "simulate.clocks.offset_max_s")
+    assert exc.value.message == "must be a number at least 0 and at most 5 s, got 9.0"
+    with pytest.raises(ConfigError, match="unknown encoder_side 'outptu'; valid choices: motor, output. "
+                                          "Did you mean 'output'?"):
+        spec.parse_simulate(_simulate("held_out", {"encoder_side": "outptu"}))
+    with pytest.raises(ConfigError, match=r"must not be negative, got \[-1.0, 2.0, 1.5, 0.6, 0.6, 0.6\]"):
+        spec.parse_simulate(_simulate("joints", {"friction_coulomb_nm": [-1.0, 2.0, 1.5, 0.6, 0.6, 0.6]}))
