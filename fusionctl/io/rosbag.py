@@ -28,18 +28,19 @@ steps and counted (``stamp_ties``); the alignment re-times batches (core/latency
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import polars as pl
 
-from fusionctl.config import build_config
+from fusionctl.config import build_config, setting
 from fusionctl.errors import DataError, FusionError
+from fusionctl.io.formats import Format
 from fusionctl.io.stream import Stream
 
-FORMAT = "rosbag"
+NAME = "rosbag"
 UR_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
              "wrist_1_joint", "wrist_2_joint", "wrist_3_joint")
 MSGTYPES = {"robot": "sensor_msgs/msg/JointState", "imu": "sensor_msgs/msg/Imu",
@@ -58,17 +59,20 @@ MAX_RANGE_M = 50.0     # as the tracker exports (io/tracker.py): metres, not mil
 class RosbagOptions:
     """Reader options of ``[devices.<robot|imu>.options]`` for format ``rosbag``."""
 
-    topic: str = field(default="", metadata={"doc": "topic to read (default: the only one of the message type)"})
-    time_source: Literal["header", "log"] = field(default="header", metadata={
-        "doc": "'header': message header stamps; 'log': the bag's receive times"})
-    tool_velocity_topic: str = field(default="/tool_velocity", metadata={
-        "doc": "robot: TwistStamped topic read as actual_TCP_speed_0..5 when the bag has it ('' : never)"})
-    wrench_topic: str = field(default="/wrench", metadata={
-        "doc": "robot: WrenchStamped topic read as actual_TCP_force_0..5 when the bag has it ('' : never)"})
-    temperature_topic: str = field(default="/joint_temperature", metadata={
-        "doc": "robot: sensor_msgs/Temperature topic (frame_id = joint name) read as joint_temperatures_0..5"})
-    frame_id: str = field(default="", metadata={
-        "doc": "tracker: the frame_id every point must carry (default: any, but one for all)"})
+    topic: str = setting("", doc="topic to read (default: the only one of the message type)")
+    time_source: Literal["header", "log"] = setting("header",
+                                                    doc="'header': message header stamps; 'log': the bag's receive "
+                                                        "times")
+    tool_velocity_topic: str = setting("/tool_velocity",
+                                       doc="robot: TwistStamped topic read as actual_TCP_speed_0..5 when the bag has "
+                                           "it ('' : never)")
+    wrench_topic: str = setting("/wrench",
+                                doc="robot: WrenchStamped topic read as actual_TCP_force_0..5 when the bag has it "
+                                    "('' : never)")
+    temperature_topic: str = setting("/joint_temperature",
+                                     doc="robot: sensor_msgs/Temperature topic (frame_id = joint name) read as "
+                                         "joint_temperatures_0..5")
+    frame_id: str = setting("", doc="tracker: the frame_id every point must carry (default: any, but one for all)")
 
 
 def is_bag(path: str | Path) -> bool:
@@ -179,7 +183,7 @@ def read(path: str | Path, kind: str, options: dict[str, Any] | None = None) -> 
             if found:
                 extra["auxiliary"] = found
     ties = extra.pop("stamp_ties", None)
-    report = {"format": FORMAT, "topic": topic, "msgtype": msgtype, "time_source": opts.time_source,
+    report = {"format": NAME, "topic": topic, "msgtype": msgtype, "time_source": opts.time_source,
               "rows_read": table.height + dropped, "rows": table.height, "duplicates_dropped": dropped, **extra}
     if is_ros1(path):
         report["bag"] = "ros1"
@@ -191,7 +195,7 @@ def read(path: str | Path, kind: str, options: dict[str, Any] | None = None) -> 
             report["rate_hz"] = round((t_ns.size - 1) * 1e9 / float(t_ns[-1] - t_ns[0]), 6)
         else:
             report["rate_hz"] = round(1e9 / float(np.median(np.diff(t_ns))), 6)
-    return Stream(kind=kind, source=path, format=FORMAT, report=report, table=table,
+    return Stream(kind=kind, source=path, format=NAME, report=report, table=table,
                   options=asdict(opts))
 
 
@@ -392,3 +396,9 @@ def _interp_held(ts: np.ndarray, vs: np.ndarray, t: np.ndarray) -> np.ndarray:
         return np.full(t.size, np.nan)
     order = np.argsort(ts, kind="stable")
     return np.interp((t - t[0]) * 1e-9, (ts[order] - t[0]) * 1e-9, vs[order])
+
+
+# a file or folder check: tried before any text is decoded, whatever the priority (which orders listings)
+FORMAT = Format(NAME, ("robot", "imu", "tracker"),
+                "ROS 1 bag, ROS 2 bag or MCAP file (JointState, Imu, PointStamped)", RosbagOptions,
+                read=read, looks_like_file=is_bag, kinds_in=kinds_in, priority=50)
