@@ -45,6 +45,7 @@ class Column:
     finite: bool = False
     monotonic: str = ""          # "", "increasing" or "strict"
     description: str = ""
+    family: str = field(default="", compare=False, repr=False)   # the schema's name with {i}, if any
 
     @property
     def dtype(self) -> pl.DataType:
@@ -71,6 +72,15 @@ class Schema:
 
     def column(self, name: str) -> Column | None:
         return self._by_name.get(name)
+
+    def family(self, pattern: str) -> tuple[str, ...]:
+        """The column names a ``{i}`` entry expands to, in schema order: ``family("actual_q_{i}")``
+        is ``("actual_q_0", ..., "actual_q_5")``. ConfigError when the schema has no such entry."""
+        names = tuple(c.name for c in self.columns if c.family == pattern)
+        if not names:
+            families = sorted({c.family for c in self.columns if c.family})
+            raise unknown_choice(f"column family of schema '{self.name}'", pattern, families, file=self.file)
+        return names
 
     @property
     def required(self) -> list[str]:
@@ -194,6 +204,12 @@ def get(name: str) -> Schema:
     return parse(res.read_text(encoding="utf-8"), file=f"schemas/{name}.toml")
 
 
+def column_family(schema: str, pattern: str) -> tuple[str, ...]:
+    """The column names of schema ``schema``'s ``{i}`` entry ``pattern`` (the one source of
+    names like ``actual_q_0..5``, ``q_0..5``, ``tcp_x..z``)."""
+    return get(schema).family(pattern)
+
+
 def validate(df: pl.DataFrame, name: str, *, where: str | None = None) -> Schema:
     """Validate ``df`` against schema ``name`` and return the schema (io.parquet calls this)."""
     return get(name).validate(df, where=where)
@@ -245,6 +261,7 @@ def parse(text: str, *, file: str = "<schema>") -> Schema:
                 finite=bool(entry.get("finite", False)),
                 monotonic=entry.get("monotonic", ""),
                 description=str(entry.get("description", "")),
+                family="" if label is None else name,
             ))
     extra_types = tuple(doc.get("extra_types", ()))
     for t in extra_types:
