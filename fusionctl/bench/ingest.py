@@ -180,7 +180,7 @@ def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
     ingest hashes the file beside the parsing, as ``ingest_run`` does."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from fusionctl.io.text import sha256_of
+    from fusionctl.io.digest import sha256_of
 
     def bare() -> None:
         pl.read_csv(path, separator=" ")

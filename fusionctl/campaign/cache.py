@@ -25,10 +25,10 @@ from pathlib import Path
 from typing import Any
 
 from fusionctl.io.atomic import write_text
+from fusionctl.io.digest import file_sha256
 
 STATE_DIR = ".fusionctl"
 DIGESTS = "digests.json"
-_CHUNK = 1 << 20
 
 
 def state_dir(base: str | Path) -> Path:
@@ -59,7 +59,7 @@ def source_digest(package_dir: str | Path) -> str:
             if name.endswith(_CODE_SUFFIXES):
                 path = Path(dirpath) / name
                 h.update(path.relative_to(base).as_posix().encode() + b"\0")
-                h.update(hashlib.sha256(path.read_bytes()).digest())
+                h.update(bytes.fromhex(file_sha256(path)))
     return h.hexdigest()
 
 
@@ -152,14 +152,6 @@ def remove_manifest(path: str | Path) -> None:
     Path(path).unlink(missing_ok=True)
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(_CHUNK):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 class DigestCache:
     """SHA-256 of files under one folder, remembered by (size, mtime_ns) in ``.fusionctl/digests.json``."""
 
@@ -180,7 +172,7 @@ class DigestCache:
         hit = self._entries.get(rel)
         if isinstance(hit, list) and len(hit) == 3 and hit[0] == st.st_size and hit[1] == st.st_mtime_ns:
             return hit[2]
-        sha = sha256_file(path)
+        sha = file_sha256(path)
         self._entries[rel] = [st.st_size, st.st_mtime_ns, sha]
         self._dirty = True
         return sha

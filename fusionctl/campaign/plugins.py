@@ -8,10 +8,10 @@ or editing a plugin recomputes its estimates.
 from __future__ import annotations
 
 import functools
-import hashlib
 import importlib.util
 from importlib.metadata import EntryPoint, entry_points
-from pathlib import Path
+
+from fusionctl.io.digest import file_sha256
 
 GROUP = "fusionctl.estimators"
 
@@ -36,7 +36,7 @@ def _module_sha256(module: str) -> str:
     if not origin or not origin.endswith(".py"):
         return ""
     try:
-        return hashlib.sha256(Path(origin).read_bytes()).hexdigest()
+        return file_sha256(origin)
     except OSError:
         return ""
 

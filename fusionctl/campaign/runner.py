@@ -36,6 +36,7 @@ from fusionctl.campaign.tasks import StageFunctions, default_stages
 from fusionctl.config import config_hash, key_line
 from fusionctl.errors import ConfigError, FusionError, OutputExistsError, UnsafeOutputError
 from fusionctl.io.atomic import RUN_LOCK, clean_temporaries, dir_lock, folder_lock, write_text
+from fusionctl.io.digest import file_sha256
 from fusionctl.jsonsafe import json_safe
 from fusionctl.pipeline import (FIT, NONE, Pipeline, check_calibrate_options, check_estimators, check_simulate,
                                 load_pipeline, validation_key)
@@ -616,7 +617,7 @@ def _file_input(path: Path) -> Callable[[], dict[str, str]]:
     def inputs() -> dict[str, str]:
         if not path.is_file():
             raise ConfigError("calibration file not found", file=path)
-        return {f"file:{path}": cache.sha256_file(path)}
+        return {f"file:{path}": file_sha256(path)}
     return inputs
 
 

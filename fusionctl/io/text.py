@@ -7,7 +7,6 @@ the column. Line numbers count every line of the file, the header included.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import re
 from collections.abc import Sequence
@@ -19,20 +18,6 @@ import polars as pl
 from fusionctl.errors import ConfigError, DataError
 
 HEAD_BYTES = 1 << 16
-
-
-def sha256_of(path: str | Path) -> str:
-    """SHA-256 of a file, or of a folder (ROS 2 bag): its files' relative names and contents."""
-    path = Path(path)
-    h = hashlib.sha256()
-    if path.is_dir():
-        for p in sorted(q for q in path.rglob("*") if q.is_file()):
-            h.update(p.relative_to(path).as_posix().encode() + b"\0")
-            with open(p, "rb") as fh:
-                h.update(hashlib.file_digest(fh, "sha256").digest())
-        return h.hexdigest()
-    with open(path, "rb") as fh:
-        return hashlib.file_digest(fh, "sha256").hexdigest()
 
 
 def read_head(path: str | Path, n: int = HEAD_BYTES) -> bytes:

@@ -1,0 +1,38 @@
+"""SHA-256 of files: the one place fusionctl hashes a file's bytes.
+
+``file_sha256`` is a file's content digest (hex), ``sha256_of`` also takes a folder (a ROS 2
+bag: its files' relative names and contents), ``update_with_file`` feeds a file into a
+running hash (for one digest over several inputs).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+
+def update_with_file(h: Any, path: str | Path) -> None:
+    """Feed the bytes of the file ``path`` into the hash object ``h`` (read in 1 MiB chunks)."""
+    with open(path, "rb") as fh:
+        while chunk := fh.read(1 << 20):
+            h.update(chunk)
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 (hex) of the bytes of the file ``path``."""
+    h = hashlib.sha256()
+    update_with_file(h, path)
+    return h.hexdigest()
+
+
+def sha256_of(path: str | Path) -> str:
+    """SHA-256 (hex) of a file, or of a folder (ROS 2 bag): its files' relative names and contents."""
+    path = Path(path)
+    if not path.is_dir():
+        return file_sha256(path)
+    h = hashlib.sha256()
+    for p in sorted(q for q in path.rglob("*") if q.is_file()):
+        h.update(p.relative_to(path).as_posix().encode() + b"\0")
+        h.update(bytes.fromhex(file_sha256(p)))
+    return h.hexdigest()
