@@ -113,6 +113,13 @@ class RunDir:
         sim = load_toml(self.simulation_toml).get("simulation", {})
         return str(sim.get("realism", "matched")) if isinstance(sim, dict) else "matched"
 
+    def relative(self, path: Path) -> str:
+        """``path`` relative to the run folder (POSIX), or its name when it lies outside."""
+        try:
+            return path.resolve().relative_to(self.root.resolve()).as_posix()
+        except ValueError:
+            return path.name
+
     def stream(self, name: str) -> Path:
         return self.streams / f"{name}.parquet"
 

@@ -29,10 +29,13 @@ from fusionctl.errors import ConfigError, EvaluationError, unknown_choice
 from fusionctl.estimators import QUATERNION_COLUMNS
 from fusionctl.io.atomic import write_text
 from fusionctl.io.parquet import read_table, write_table
+from fusionctl.io.schemas import column_family
 from fusionctl.rundir import RunDir
 
 FORMATS = ("tum", "kitti", "csv", "parquet")
 REFERENCES = ("tracker", "truth")
+XYZ = column_family("estimate", "{i}")            # x, y, z (estimates and evaluation/reference.parquet)
+TRUE_TCP = column_family("truth", "tcp_{i}")
 SUFFIX = {"tum": ".tum", "kitti": ".kitti", "csv": ".csv", "parquet": ".parquet"}
 
 
@@ -63,7 +66,7 @@ def load_estimate(run_dir: str | Path, name: str) -> Trajectory:
         raise unknown_choice("estimate", name, have) if have else EvaluationError(
             f"run has no estimates (run `fusionctl run {run_dir}` first)", file=f)
     df, _ = read_table(f, schema="estimate")
-    xyz = df.select("x", "y", "z").to_numpy().astype(float)
+    xyz = df.select(*XYZ).to_numpy().astype(float)
     quat = (df.select(*QUATERNION_COLUMNS).to_numpy().astype(float)
             if all(c in df.columns for c in QUATERNION_COLUMNS) else _identity(df.height))
     return Trajectory(df["t_ns"].cast(pl.Int64).to_numpy(), xyz, quat)
@@ -80,15 +83,15 @@ def load_reference(run_dir: str | Path, reference: str = "tracker") -> Trajector
         if not f.is_file():
             raise EvaluationError(f"no tracker reference yet: run `fusionctl evaluate {run_dir}` first", file=f)
         df, _ = read_table(f)
-        df = df.drop_nulls(["x", "y", "z"])
-        return Trajectory(df["t_ns"].cast(pl.Int64).to_numpy(), df.select("x", "y", "z").to_numpy().astype(float),
+        df = df.drop_nulls(list(XYZ))
+        return Trajectory(df["t_ns"].cast(pl.Int64).to_numpy(), df.select(*XYZ).to_numpy().astype(float),
                           _identity(df.height))
     f = rd.truth
     if not f.is_file():
         raise EvaluationError("--reference truth needs truth.parquet (simulated runs only)", file=f)
     df, _ = read_table(f)
     return Trajectory(df["t_ns"].cast(pl.Int64).to_numpy(),
-                      df.select("tcp_x", "tcp_y", "tcp_z").to_numpy().astype(float), _identity(df.height))
+                      df.select(*TRUE_TCP).to_numpy().astype(float), _identity(df.height))
 
 
 def at_times(traj: Trajectory, reference: Trajectory) -> tuple[Trajectory, Trajectory]:

@@ -32,15 +32,25 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fusionctl.config import config_hash, key_line
+from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.memory import release_free_memory
 from fusionctl.errors import AlignmentError, ConfigError, DataError, unknown_choice
 from fusionctl.io import detect, schemas
 from fusionctl.io.atomic import RUN_LOCK, atomic_group, clean_temporaries, dir_lock
+from fusionctl.io.digest import sha256_of
 from fusionctl.io.outputs import check_output
-from fusionctl.io.parquet import read_metadata, read_table, sink_table, write_batches, write_table
+from fusionctl.io.parquet import (
+    read_metadata,
+    read_table,
+    sink_table,
+    write_batches,
+    write_table,
+)
 from fusionctl.io.stream import Stream
-from fusionctl.io.text import sha256_of
 from fusionctl.rundir import DEFAULT_TOOL, DEVICE_NAMES, RunDir, RunInfo, read_run_toml
+from fusionctl.stages.inputs import resolve_robot, toml_text
+from fusionctl.stages.poses import DEVICE as POSE_DEVICE
+from fusionctl.stages.poses import ingest_pose_table
 
 DEFAULT_RATES = (100.0, 490.0, 500.0)
 MAX_VIEW_RATE_HZ = 10_000.0      # the fastest clock of any device (Xsens SampleTimeFine ticks)
@@ -101,7 +111,7 @@ def plan_devices(info: RunInfo, formats: dict[str, str] | None = None, *, requir
     for name, dev in info.devices.items():
         if name not in DEVICE_NAMES:
             raise unknown_choice("device", name, DEVICE_NAMES, file=run_toml, key=f"devices.{name}",
-                                 line=key_line(_toml_text(run_toml), f"devices.{name}", None))
+                                 line=key_line(toml_text(run_toml), f"devices.{name}", None))
         if not dev.file.exists():
             raise DataError(f"raw file of device '{name}' not found", file=dev.file)
         check_raw_file(dev.file, info.root)
@@ -111,7 +121,7 @@ def plan_devices(info: RunInfo, formats: dict[str, str] | None = None, *, requir
             fmt = detect.detect(dev.file)
         fdesc = detect.get(fmt, file=run_toml, key=f"devices.{name}.format")
         if dev.options:   # before any file is read, naming run.toml rather than the raw file
-            detect.check_options(fmt, name, dev.options, file=run_toml, text=_toml_text(run_toml))
+            detect.check_options(fmt, name, dev.options, file=run_toml, text=toml_text(run_toml))
         if name not in fdesc.kinds:
             how = "looks like" if detected else "is declared as"
             raise DataError(f"{how} '{fmt}' ({fdesc.description}), which holds {' or '.join(fdesc.kinds)} "
@@ -210,9 +220,9 @@ def ingest_run(run_dir: str | Path, *, formats: dict[str, str] | None = None,
     info = read_run_toml(rd.root)
     check_outputs(rd, INGEST_OUTPUTS)
     if "poses" in info.devices:       # a static pose table: no clocks, no views
-        from fusionctl.stages.poses import ingest_pose_table
-
-        return ingest_pose_table(rd.root, formats=formats, progress=progress)
+        done = ingest_pose_table(rd.root, formats=formats, progress=progress)
+        return IngestResult(run_dir=rd.root, streams={POSE_DEVICE: done.stream}, reports={POSE_DEVICE: done.report},
+                            warnings=done.warnings)
     rates = _check_rates(rates)
     check_timing_table(info)
     accept = _check_accept(accept_low_confidence)
@@ -391,7 +401,7 @@ def check_timing_table(info: RunInfo) -> None:
         file = info.root / "run.toml"
         key = exc.key or "timing"
         sub = key.split(".", 1)[1] if "." in key else None
-        raise ConfigError(exc.message, file=file, key=key, line=key_line(_toml_text(file), "timing", sub)) from None
+        raise ConfigError(exc.message, file=file, key=key, line=key_line(toml_text(file), "timing", sub)) from None
 
 
 def tool_warnings(info: RunInfo, kin, robot: pl.DataFrame) -> list[str]:
@@ -426,54 +436,13 @@ def robot_sample(path: Path, n: int = 200) -> pl.DataFrame:
     return lf.select(cols).gather_every(max(1, rows // n)).collect()
 
 
-def _kinematics(info: RunInfo):
-    from fusionctl.core.kinematics import RobotKinematics
-    from fusionctl.robots import load_calibration, load_robot, load_tool
-
-    with run_toml_errors(info, "robot"):
-        spec = load_robot(info.model_ref(info.robot))
-    with run_toml_errors(info, "tool"):
-        tool = load_tool(info.model_ref(info.tool))
-    cal = None
-    if info.calibration is not None:
-        with run_toml_errors(info, "calibration"):
-            cal = load_calibration(info.calibration, robot=info.robot)
-    return RobotKinematics(spec, cal, tool)
-
-
-@contextlib.contextmanager
-def run_toml_errors(info: RunInfo, key: str) -> Iterator[None]:
-    """Re-raise a ConfigError about run.toml's value of ``key`` (an unknown robot or tool name,
-    a file that does not exist) naming run.toml, the line and the key. Errors inside a file
-    the value names (a bad robot model) keep naming that file."""
-    try:
-        yield
-    except ConfigError as exc:
-        value = info.raw.get(key)
-        names_value = isinstance(value, str) and exc.file in (str(Path(value)), str((info.root / value).resolve()))
-        if exc.file is None:
-            message = exc.message
-        elif names_value and not Path(exc.file).exists():
-            message = f"{exc.message}: '{value}'"          # e.g. "file not found: 'cal.toml'"
-        else:
-            raise
-        file = info.root / "run.toml"
-        raise ConfigError(message, file=file, key=key, line=key_line(_toml_text(file), "", key)) from None
-
-
-def _toml_text(path: Path) -> str:
-    """The text of a TOML file already parsed (for line numbers in errors); "" when unreadable."""
-    try:
-        return path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError):
-        return ""
+def _kinematics(info: RunInfo) -> RobotKinematics:
+    """The run's calibrated kinematics (stages.inputs.resolve_robot: its errors name run.toml)."""
+    return resolve_robot(info).kinematics()
 
 
 def _rel(rd: RunDir, path: Path) -> str:
-    try:
-        return path.resolve().relative_to(rd.root.resolve()).as_posix()
-    except ValueError:
-        return path.name
+    return rd.relative(path)
 
 
 def _stream_metadata(rd: RunDir, plan: DevicePlan, st: Stream, sha: Future):

@@ -27,18 +27,26 @@ import polars as pl
 import tomli_w
 
 from fusionctl import __version__
-from fusionctl.core.noise import NoiseEstimate, Segment, pool, pooled_sigma, standstill_segments
+from fusionctl.core.noise import (
+    NoiseEstimate,
+    Segment,
+    pool,
+    pooled_sigma,
+    standstill_segments,
+)
 from fusionctl.errors import ConfigError, DataError
 from fusionctl.io.atomic import write_text
 from fusionctl.io.parquet import read_table
-from fusionctl.rundir import RunDir, read_run_toml
+from fusionctl.io.schemas import column_family
+from fusionctl.stages.inputs import TARGET_QD, XYZ, Q, column_array, run_inputs
 
+# sensor -> (aligned stream, its columns (schemas/<stream>.toml), unit)
 CHANNELS: dict[str, tuple[str, tuple[str, ...], str]] = {
-    "encoder": ("robot", tuple(f"actual_q_{i}" for i in range(6)), "rad"),
-    "imu": ("imu", ("acc_x", "acc_y", "acc_z"), "m/s^2"),
-    "gyroscope": ("imu", ("gyr_x", "gyr_y", "gyr_z"), "rad/s"),
-    "optical": ("optical", ("velocity_1", "velocity_2"), "m/s"),
-    "tracker": ("tracker", ("x", "y", "z"), "m"),
+    "encoder": ("robot", Q, "rad"),
+    "imu": ("imu", column_family("imu", "acc_{i}"), "m/s^2"),
+    "gyroscope": ("imu", column_family("imu", "gyr_{i}"), "rad/s"),
+    "optical": ("optical", column_family("optical", "velocity_{i}"), "m/s"),
+    "tracker": ("tracker", XYZ, "m"),
 }
 
 
@@ -86,10 +94,6 @@ class NoiseReport:
                 "missing": self.missing, "ekf": self.ekf_values()}
 
 
-def _array(df: pl.DataFrame, cols: Sequence[str]) -> np.ndarray:
-    return np.column_stack([df[c].cast(pl.Float64).fill_null(float("nan")).to_numpy() for c in cols])
-
-
 def estimate_noise(run_dirs: Sequence[str | Path], *, min_duration_s: float = 0.5, margin_s: float = 0.2,
                    speed_tol_rad_s: float = 2e-3, detrend: str = "mean") -> NoiseReport:
     """Noise of every sensor from the standstills of ``run_dirs`` (ingested runs).
@@ -102,16 +106,15 @@ def estimate_noise(run_dirs: Sequence[str | Path], *, min_duration_s: float = 0.
     per_sensor: dict[str, list[NoiseEstimate]] = {}
     report = NoiseReport(runs=[])
     for d in run_dirs:
-        rd = RunDir(d)
-        info = read_run_toml(rd.root)
+        inputs = run_inputs(d)           # the robot model is not needed: it is not resolved
+        rd, info = inputs.rd, inputs.info
         robot_file = rd.aligned_stream("robot")
-        if not robot_file.is_file():
+        if not inputs.has_stream("robot"):
             raise DataError(f"run not ingested: run `fusionctl ingest {rd.root}` first", file=robot_file)
         robot, _ = read_table(robot_file)
         t = robot["t_ns"].cast(pl.Int64).to_numpy() * 1e-9
-        q = _array(robot, CHANNELS["encoder"][1])
-        tqd_cols = [f"target_qd_{i}" for i in range(6)]
-        tqd = _array(robot, tqd_cols) if all(c in robot.columns for c in tqd_cols) else None
+        q = column_array(robot, Q, robot_file)
+        tqd = column_array(robot, TARGET_QD, robot_file) if all(c in robot.columns for c in TARGET_QD) else None
         segs = standstill_segments(t, q, target_qd=tqd, speed_tol_rad_s=speed_tol_rad_s,
                                    min_duration_s=min_duration_s, margin_s=margin_s)
         report.runs.append(info.name)
@@ -123,7 +126,7 @@ def estimate_noise(run_dirs: Sequence[str | Path], *, min_duration_s: float = 0.
         for sensor, (stream, cols, _unit) in CHANNELS.items():
             if stream not in tables:
                 f = rd.aligned_stream(stream)
-                if not f.is_file():
+                if not inputs.has_stream(stream):
                     report.missing.append(f"{info.name}: no aligned {stream} stream")
                     tables[stream] = None
                     continue
@@ -136,7 +139,8 @@ def estimate_noise(run_dirs: Sequence[str | Path], *, min_duration_s: float = 0.
                     report.missing.append(f"{info.name}: {stream} has no {', '.join(cols)}")
                 continue
             ts = df["t_ns"].cast(pl.Int64).to_numpy() * 1e-9
-            per_sensor.setdefault(sensor, []).append(pooled_sigma(ts, _array(df, cols), segs, detrend=detrend))
+            per_sensor.setdefault(sensor, []).append(pooled_sigma(ts, column_array(df, cols, rd.aligned_stream(stream)), segs,
+                                                                  detrend=detrend))
     if not any(report.segments.values()):
         raise DataError("no standstill found in any run (the robot never rests for "
                         f"{min_duration_s:g} s); noise cannot be estimated", file=Path(run_dirs[0]))

@@ -12,21 +12,49 @@ standstill average. Calibrate, evaluate, noise and report read that file
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from html import escape
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import polars as pl
+import tomli_w
 
-from fusionctl.config import config_hash
+from fusionctl import __version__
+from fusionctl.config import config_hash, load_toml
+from fusionctl.core.kinematics import RobotKinematics
+from fusionctl.core.pose_calibration import (
+    LOSSES,
+    PoseData,
+    PoseFit,
+    PoseFitOptions,
+    Selection,
+    fit_pose_table,
+    nominal_score,
+    parameter_names,
+    repeat_groups,
+    repeatability,
+    residual_table,
+    score,
+)
 from fusionctl.core.robot import RobotSpec, Tool
-from fusionctl.errors import ConfigError, DataError, EvaluationError
+from fusionctl.errors import (
+    ConfigError,
+    DataError,
+    EvaluationError,
+    ReportError,
+    unknown_choice,
+)
 from fusionctl.io import detect
-from fusionctl.io.atomic import atomic_dir
-from fusionctl.io.parquet import read_table
+from fusionctl.io.atomic import atomic_dir, atomic_path, write_text
+from fusionctl.io.digest import sha256_of
+from fusionctl.io.parquet import read_table, write_table
 from fusionctl.io.poses import JOINTS, rotations
-from fusionctl.io.text import sha256_of
+from fusionctl.robots import calibration_to_toml, load_calibration, load_robot
 from fusionctl.rundir import RunDir, RunInfo, read_run_toml
+from fusionctl.stages.inputs import resolve_robot, toml_text
 
 DEVICE = "poses"
 
@@ -39,11 +67,19 @@ def is_pose_run(run_dir: str | Path) -> bool:
         return False
 
 
-def ingest_pose_table(run_dir: str | Path, *, formats: dict[str, str] | None = None, progress=None):
-    """Read the pose table of a pose-table run and write ``streams/poses.parquet`` atomically.
-    Returns an ``IngestResult`` (no aligned streams, no timing)."""
-    from fusionctl.stages.ingest import IngestResult, _kinematics, _rel, _toml_text
+@dataclass
+class PoseTableIngest:
+    """What ``ingest_pose_table`` wrote: the stream, its reader's report, and warnings."""
 
+    stream: Path
+    report: dict[str, Any]
+    warnings: list[str] = field(default_factory=list)
+
+
+def ingest_pose_table(run_dir: str | Path, *, formats: dict[str, str] | None = None,
+                      progress=None) -> PoseTableIngest:
+    """Read the pose table of a pose-table run and write ``streams/poses.parquet`` atomically
+    (no aligned streams, no timing: ``ingest_run`` reports it as its IngestResult)."""
     say = progress or (lambda msg: None)
     rd = RunDir(run_dir)
     info = read_run_toml(rd.root)
@@ -66,27 +102,24 @@ def ingest_pose_table(run_dir: str | Path, *, formats: dict[str, str] | None = N
         raise DataError(f"'{fmt}' ({fdesc.description}) holds {' or '.join(fdesc.kinds)} data, not a pose table",
                         file=dev.file)
     if dev.options:
-        detect.check_options(fmt, DEVICE, dev.options, file=run_toml, text=_toml_text(run_toml))
-    _kinematics(info)                      # robot and tool of run.toml exist (named errors)
-    say(f"reading poses ({_rel(rd, dev.file)}, {fmt})")
+        detect.check_options(fmt, DEVICE, dev.options, file=run_toml, text=toml_text(run_toml))
+    resolve_robot(info)                    # robot, tool and calibration of run.toml load (named errors)
+    say(f"reading poses ({rd.relative(dev.file)}, {fmt})")
     try:
         st = detect.read(dev.file, DEVICE, fmt, dev.options)
     except ConfigError as exc:              # an option the file contradicts: name run.toml's key
         raise ConfigError(exc.message, file=run_toml, key=f"devices.poses.options.{exc.key}" if exc.key else None
                           ) from None
     sha = sha256_of(dev.file)
-    result = IngestResult(run_dir=rd.root)
     with atomic_dir(rd.streams) as sdir:
         say("writing streams/poses.parquet")
-        st.write(sdir / "poses.parquet", {"source_sha256": {_rel(rd, dev.file): sha},
+        st.write(sdir / "poses.parquet", {"source_sha256": {rd.relative(dev.file): sha},
                                           "config_hash": config_hash({"format": fmt, "options": st.options}),
                                           "reader": {"format": fmt, "options": st.options},
                                           "ingest": {**st.report, "format": fmt}})
-    result.streams = {DEVICE: rd.stream(DEVICE)}
-    result.reports = {DEVICE: {**st.report, "format": fmt}}
-    if st.report.get("warning"):
-        result.warnings.append(f"poses: {st.report['warning']}")
-    return result
+    warning = st.report.get("warning")
+    return PoseTableIngest(stream=rd.stream(DEVICE), report={**st.report, "format": fmt},
+                           warnings=[f"poses: {warning}"] if warning else [])
 
 
 @dataclass
@@ -112,9 +145,6 @@ class PoseTable:
 
 def load_pose_table(run_dir: str | Path) -> PoseTable:
     """The pose table of an ingested pose-table run; DataError saying to ingest when missing."""
-    from fusionctl.robots import load_robot, load_tool
-    from fusionctl.stages.ingest import run_toml_errors
-
     rd = RunDir(run_dir)
     info = read_run_toml(rd.root)
     if DEVICE not in info.devices:
@@ -123,16 +153,13 @@ def load_pose_table(run_dir: str | Path) -> PoseTable:
     if not path.is_file():
         raise DataError(f"pose table not ingested: run `fusionctl ingest {rd.root}` first", file=path)
     df, _ = read_table(path, schema=DEVICE)
-    with run_toml_errors(info, "robot"):
-        spec = load_robot(info.model_ref(info.robot))
-    with run_toml_errors(info, "tool"):
-        tool = load_tool(info.model_ref(info.tool))
+    model = resolve_robot(info)
     rot = rotations(df)
     temp = df["temperature"].to_numpy() if "temperature" in df.columns and df["temperature"].null_count() == 0 \
         else None
     std = (df.select("std_x", "std_y", "std_z").to_numpy()
            if "std_x" in df.columns and df["std_x"].null_count() == 0 else None)
-    return PoseTable(name=info.name, path=path, info=info, spec=spec, tool=tool, frame=df,
+    return PoseTable(name=info.name, path=path, info=info, spec=model.spec, tool=model.tool, frame=df,
                      q=df.select(JOINTS).to_numpy(), y=df.select("x", "y", "z").to_numpy(),
                      lines=df["line"].to_numpy(), R=None if rot is None else rot.as_matrix(),
                      temperature=temp, std=std)
@@ -142,13 +169,11 @@ def load_pose_table(run_dir: str | Path) -> PoseTable:
 
 def pose_data(table: PoseTable):
     """The arrays of a table as ``core.pose_calibration.PoseData``."""
-    from fusionctl.core.pose_calibration import PoseData
 
     return PoseData(q=table.q, y=table.y, R=table.R, temperature=table.temperature, lines=table.lines)
 
 
 def _stack(tables: list[PoseTable]):
-    from fusionctl.core.pose_calibration import PoseData
 
     def cat(attr):
         parts = [getattr(t, attr) for t in tables]
@@ -199,16 +224,6 @@ def calibrate_pose_runs(run_dirs, out, *, robot=None, compliance=(2, 3, 4, 5), p
     runs, scored with the fitted registration and with it refitted (kinematics fixed).
     Nothing is written when the fit fails.
     """
-    from fusionctl import __version__
-    from fusionctl.core.pose_calibration import (
-        LOSSES,
-        PoseFitOptions,
-        fit_pose_table,
-        nominal_score,
-    )
-    from fusionctl.errors import unknown_choice
-    from fusionctl.io.atomic import write_text
-    from fusionctl.robots import calibration_to_toml, load_robot
 
     if loss not in LOSSES:
         raise unknown_choice("loss", loss, LOSSES)
@@ -265,7 +280,6 @@ def calibrate_pose_runs(run_dirs, out, *, robot=None, compliance=(2, 3, 4, 5), p
     if out is not None:
         cal = fit.calibration(spec.name, f"fusionctl {__version__} calibrate on pose tables {', '.join(run_names)}")
         extras = {"poses": {**fit.extras(), "loss": loss}}
-        import tomli_w
 
         write_text(Path(out), _pose_header(result) + calibration_to_toml(cal) + "\n" + tomli_w.dumps(extras))
         result.file = Path(out)
@@ -273,7 +287,6 @@ def calibrate_pose_runs(run_dirs, out, *, robot=None, compliance=(2, 3, 4, 5), p
 
 
 def _table(residual_m: np.ndarray) -> dict:
-    from fusionctl.core.pose_calibration import residual_table
 
     return residual_table(residual_m)
 
@@ -281,7 +294,6 @@ def _table(residual_m: np.ndarray) -> dict:
 def validate_table(spec, fit, table: PoseTable, *, probe_prior) -> dict:
     """Scores of ``fit`` on a held-out table: nominal (own registration), calibrated with the
     fitted registration, calibrated with the registration refitted (kinematics fixed)."""
-    from fusionctl.core.pose_calibration import nominal_score, score
 
     data = pose_data(table)
     fixed = score(spec, fit, data, refit_registration=False)
@@ -322,14 +334,6 @@ def _pose_header(result: PoseCalibration) -> str:
 def fit_from_file(path: str | Path, robot: str):
     """A ``PoseFit`` carrying the kinematics of a calibration file (deltas, compliance, and
     the ``[poses]`` extras a pose-table calibration writes), for scoring other tables."""
-    from fusionctl.config import load_toml
-    from fusionctl.core.pose_calibration import (
-        PoseFit,
-        PoseFitOptions,
-        Selection,
-        parameter_names,
-    )
-    from fusionctl.robots import load_calibration
 
     cal = load_calibration(path, robot=robot)
     extras = load_toml(Path(path)).get("poses", {})
@@ -368,11 +372,7 @@ def evaluate_pose_run(run_dir: str | Path, *, calibration: str | Path | None = N
     """Score nominal and calibrated FK on a pose-table run; writes evaluation/poses.json and
     evaluation/pose_residuals.parquet. ``calibration``: a calibration file (default run.toml's;
     "none" or absent: nominal only). Per axis and 3-D: RMSE, mean, Std, p95, max (m)."""
-    import json
 
-    from fusionctl.core.pose_calibration import nominal_score, score
-    from fusionctl.io.atomic import atomic_path
-    from fusionctl.io.parquet import write_table
 
     table = load_pose_table(run_dir)
     rd = RunDir(run_dir)
@@ -410,7 +410,6 @@ def evaluate_pose_run(run_dir: str | Path, *, calibration: str | Path | None = N
 
 def _base_positions(table: PoseTable) -> np.ndarray:
     """Nominal flange positions in base (N, 3; m): where in the workspace each pose is."""
-    from fusionctl.core.kinematics import RobotKinematics
 
     return RobotKinematics(table.spec, None, None).poses(table.q, "flange")[:, :3, 3]
 
@@ -418,10 +417,7 @@ def _base_positions(table: PoseTable) -> np.ndarray:
 def report_pose_run(run_dir: str | Path) -> Path:
     """report/index.html of an evaluated pose-table run: the statistics tables and figures of
     the residual over the workspace, against temperature, and as a histogram."""
-    import json
 
-    from fusionctl.errors import ReportError
-    from fusionctl.io.atomic import atomic_dir
     from fusionctl.report.pose_figures import pose_figures
 
     rd = RunDir(run_dir)
@@ -448,7 +444,6 @@ def _stats_rows(label: str, stats: dict) -> str:
 
 
 def _pose_html(doc: dict, figures) -> str:
-    from html import escape
 
     rows = [_stats_rows("nominal FK (own registration)", doc["nominal"])]
     if "calibrated" in doc:
@@ -470,7 +465,6 @@ def _pose_html(doc: dict, figures) -> str:
 def pose_repeatability(run_dir: str | Path, *, tolerance_rad: float = 1e-4) -> dict:
     """Repeatability from the repeated poses of a pose-table run (``core.pose_calibration.repeatability``);
     ``lines`` lists the raw file's lines of each repeat group."""
-    from fusionctl.core.pose_calibration import repeat_groups, repeatability
 
     table = load_pose_table(run_dir)
     groups = repeat_groups(table.q, tolerance_rad=tolerance_rad)

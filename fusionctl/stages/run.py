@@ -7,7 +7,6 @@ Config values are merged defaults < config file < ``--set`` (``merge_values``).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -22,15 +21,28 @@ import numpy as np
 import polars as pl
 
 from fusionctl.config import config_hash, key_line
-from fusionctl.errors import ConfigError, DataError, EstimatorError, FusionError, nearest
-from fusionctl.estimators import AlignedRun, Estimate, Registry, RobotContext, config_to_dict, registry as _registry
+from fusionctl.errors import (
+    ConfigError,
+    DataError,
+    EstimatorError,
+    FusionError,
+    nearest,
+)
+from fusionctl.estimators import (
+    AlignedRun,
+    Estimate,
+    Registry,
+    RobotContext,
+    config_to_dict,
+)
+from fusionctl.estimators import registry as _registry
+from fusionctl.io.digest import file_sha256
 from fusionctl.io.outputs import check_output
 from fusionctl.io.parquet import read_table, write_table
-from fusionctl.robots import load_calibration, load_robot, load_tool
 from fusionctl.rundir import RunDir, RunInfo, read_run_toml
-from fusionctl.stages.ingest import robot_sample, run_toml_errors, tool_warnings
+from fusionctl.stages.ingest import robot_sample, tool_warnings
+from fusionctl.stages.inputs import resolve_robot
 
-NO_CALIBRATION = "none"   # --calibration none: the nominal model even if run.toml names a file
 # Per estimator run: generous (the filterpy reference EKF takes ~18 min for one hour at 500 Hz,
 # docs/ekf.md); a plugin that hangs fails after it instead of blocking a campaign forever.
 DEFAULT_TIMEOUT_S = 3600.0
@@ -102,31 +114,11 @@ def load_aligned(run_dir: str | Path, info: RunInfo | None = None) -> AlignedRun
 
 def robot_context(info: RunInfo, *, robot: str | Path | None = None,
                   calibration: str | Path | None = None) -> RobotContext:
-    """The robot of a run: model from run.toml (or ``robot``), its tool, and calibration.
-
-    ``calibration`` overrides run.toml's file; ``"none"`` forces the nominal model.
-    """
-    if robot is not None:
-        spec = load_robot(robot)
-    else:
-        with run_toml_errors(info, "robot"):
-            spec = load_robot(info.model_ref(info.robot))
-    with run_toml_errors(info, "tool"):
-        tool = load_tool(info.model_ref(info.tool))
-    if calibration is not None and str(calibration) == NO_CALIBRATION:
-        cal_file = None
-    elif calibration is not None:
-        cal_file = Path(calibration)
-    else:
-        cal_file = info.calibration
-    if cal_file is None:
-        cal = None
-    elif calibration is None:
-        with run_toml_errors(info, "calibration"):
-            cal = load_calibration(cal_file, robot=spec.name)
-    else:
-        cal = load_calibration(cal_file, robot=spec.name)
-    return RobotContext.build(spec, tool, cal, calibration_file=cal_file)
+    """The robot of a run (``stages.inputs.resolve_robot``): model from run.toml (or ``robot``),
+    its tool, and calibration. ``calibration`` overrides run.toml's file; ``"none"`` forces the
+    nominal model. ConfigError (exit 2) for any problem with them."""
+    model = resolve_robot(info, robot=robot, calibration=calibration)
+    return RobotContext.build(model.spec, model.tool, model.calibration, calibration_file=model.calibration_file)
 
 
 def check_inputs(aligned: AlignedRun, name: str, requires: Sequence[str]) -> None:
@@ -306,14 +298,6 @@ def _start_ns(aligned: AlignedRun) -> int | None:
     return None if first.is_empty() or first.item() is None else int(first.item())
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def relative_to_run(path: str | Path, run_root: str | Path) -> str:
     """``path`` relative to the run folder (POSIX, e.g. ``../calibration.toml`` for a campaign's
     fitted file): an output's bytes must not depend on where the root lies."""
@@ -327,10 +311,10 @@ def _write(aligned: AlignedRun, reg: Registry, name: str, label: str, cls: type,
     streams = aligned.streams
     if isinstance(streams, AlignedStreams):
         for s in streams.read():
-            sources[f"aligned/{s}.parquet"] = _sha256(streams.path(s))
+            sources[f"aligned/{s}.parquet"] = file_sha256(streams.path(s))
     cal_sha = cal_ref = None
     if ctx.calibration_file is not None:
-        cal_sha = _sha256(ctx.calibration_file)
+        cal_sha = file_sha256(ctx.calibration_file)
         cal_ref = relative_to_run(ctx.calibration_file, rd.root)
         sources[cal_ref] = cal_sha
     plugin = reg.info(name)

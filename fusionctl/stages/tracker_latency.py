@@ -19,6 +19,9 @@ from threadpoolctl import threadpool_limits
 from fusionctl.core.latency import estimate_latency, stale_points
 from fusionctl.core.timing import ClockEstimate, TimingConfig, reference_motion
 from fusionctl.io.rosbag import strictly_increasing
+from fusionctl.io.schemas import column_family
+
+XYZ = column_family("tracker", "{i}")     # the SMR position columns (tracker frame, m)
 
 METHOD = "latency: tracker/FK speed cross-correlation + soft-L1 rigid least-squares (batched stamps re-timed)"
 
@@ -37,7 +40,7 @@ def align_tracker(tracker: pl.DataFrame, robot: pl.DataFrame, kin, cfg: TimingCo
     base_ns = int(robot["t_ns"].min())
     ref = reference_motion(robot, kin, base_ns)
     t_stamp_ns = tracker["t_ns"].to_numpy().astype(np.int64)
-    y = tracker.select(["x", "y", "z"]).fill_null(np.nan).to_numpy().astype(float)
+    y = tracker.select(list(XYZ)).fill_null(np.nan).to_numpy().astype(float)
     t_stamp = (t_stamp_ns - base_ns) * 1e-9
     # one BLAS thread, as align_streams: the same bytes on every machine, and no oversubscription
     with threadpool_limits(limits=1, user_api="blas"):
