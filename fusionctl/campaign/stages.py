@@ -90,7 +90,7 @@ def registration(*, run_dirs: list[str], out: str, source: str = "rpd",
     import json
 
     from fusionctl.io.atomic import write_text
-    from fusionctl.stages.evaluate import fit_registration_runs
+    from fusionctl.stages.registration import fit_registration_runs
 
     fit = fit_registration_runs([Path(d) for d in run_dirs], source=source, mode="calibration-run",
                                 calibration=calibration)

@@ -1,4 +1,7 @@
-"""Campaign tables from per-run metrics.json documents, grouped by path and feed (pure, no I/O).
+"""Campaign tables from per-run metrics.json documents, grouped by path and feed.
+
+``summarize_campaign`` reads the runs' evaluation/ (campaign-summary.json of ``fusionctl
+evaluate --summary``); everything else here is pure, no I/O.
 
 The statistics over repetitions (mean, sample std N-1, improvement over RPD of the
 means) come from ``fusionctl.core.metrics.aggregate_repetitions``, as the paper averages
@@ -10,14 +13,25 @@ core.metrics does not aggregate (mean and sample std over repetitions likewise).
 from __future__ import annotations
 
 import hashlib
+import json
 import re
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import polars as pl
 
+from fusionctl import __version__
+from fusionctl.core import iso9283
 from fusionctl.core import metrics as core_metrics
+from fusionctl.errors import EvaluationError
+from fusionctl.io.parquet import read_table
+from fusionctl.io.schemas import column_family
+from fusionctl.jsonsafe import json_safe
 from fusionctl.report.model import estimator_order
+from fusionctl.rundir import RunDir
 
 # metrics.json's ISO 9283 of the measured paths (rows beside the estimators).
 ISO_MEASURED = (("tracker", "reference_iso9283"), ("truth", "truth_iso9283"))
@@ -385,3 +399,99 @@ def sweep_series(points, roles: dict[str, Role], *, ref: str = "truth", axis: st
                     [per[base][r] - v for r, v in per[n].items() if base and r in per[base]])
         out.append(ser)
     return out
+
+
+# --- ISO 9283 over paths -----------------------------------------------------------------------
+
+def _moving_part(cmd_t: np.ndarray, cmd: np.ndarray) -> slice:
+    """From the first to the last commanded motion (standstills at both ends removed)."""
+    step = np.linalg.norm(np.diff(cmd, axis=0), axis=1)
+    moving = np.flatnonzero(step > 1e-9)
+    if len(moving) == 0:
+        return slice(0, 0)
+    return slice(int(moving[0]), int(moving[-1]) + 2)
+
+
+def iso_characteristics(cmd: tuple[np.ndarray, np.ndarray] | None, attained: list[tuple[np.ndarray, np.ndarray]],
+                        feed_mm_s: float | None, commands: list[tuple[np.ndarray, np.ndarray]] | None = None
+                        ) -> dict[str, Any] | None:
+    """ISO 9283 characteristics (a dict for metrics.json), None without a commanded path."""
+    if cmd is None:
+        return None
+    t, x = cmd
+    sl = _moving_part(t, x)
+    if sl.stop - sl.start < 3:
+        return None
+    cmds = None
+    if commands is not None:
+        cmds = []
+        for ct, cx in commands:
+            s2 = _moving_part(ct, cx)
+            cmds.append((ct[s2] * 1e-9, cx[s2]))
+    res = iso9283.path_characteristics(t[sl] * 1e-9, x[sl], [(a * 1e-9, b) for a, b in attained],
+                                       commands=cmds, v_command_m_s=feed_mm_s / 1000 if feed_mm_s else None)
+    return res.to_dict()
+
+
+# --- the campaign summary --------------------------------------------------------------------------
+
+XYZ = column_family("estimate", "{i}")
+Commanded = Callable[[Path], "tuple[np.ndarray, np.ndarray] | None"]   # run -> (t_ns, xyz in base) or None
+
+
+def _load_path(run: Path, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(t_ns, xyz) of an estimate of ``run``, or of its tracker reference (``__reference__``)."""
+    rd = RunDir(run)
+    f = rd.evaluation / "reference.parquet" if name == "__reference__" else rd.estimate(name)
+    if not f.is_file():
+        return None
+    df, _ = read_table(f)
+    missing = [c for c in XYZ if c not in df.columns]
+    if missing:
+        raise EvaluationError(f"has no column '{missing[0]}'", file=f, column=missing[0])
+    xyz = np.column_stack([df[c].cast(pl.Float64).fill_null(float("nan")).to_numpy() for c in XYZ])
+    return df["t_ns"].cast(pl.Int64).to_numpy(), xyz
+
+
+def summarize_campaign(run_dirs: Sequence[str | Path], commanded: Commanded) -> dict[str, Any]:
+    """Average the evaluated runs' metrics over repetitions of each path and feed, with spread,
+    improvement over ``rpd`` (%), and ISO 9283 over the repetitions (AT of the barycentre
+    path, RT, AV, RV; only when ``commanded`` gives every run's commanded path). Runs without
+    evaluation/metrics.json are listed as skipped."""
+    groups: dict[tuple[str, float | None], list[tuple[Path, dict]]] = {}
+    skipped = []
+    for d in run_dirs:
+        d = Path(d)
+        f = RunDir(d).evaluation / "metrics.json"
+        if not f.is_file():
+            skipped.append(str(d))
+            continue
+        try:
+            doc = json.loads(f.read_text())
+        except json.JSONDecodeError as exc:
+            raise EvaluationError(f"invalid JSON: {exc.msg}", file=f, line=exc.lineno) from None
+        groups.setdefault((doc.get("path"), doc.get("feed_mm_s")), []).append((d, doc))
+    out_groups = []
+    for (path, feed), runs in sorted(groups.items(), key=lambda kv: (str(kv[0][0]), kv[0][1] or 0)):
+        docs = [doc for _, doc in runs]
+        entry: dict[str, Any] = {
+            "path": path, "feed_mm_s": feed, "runs": [doc.get("run") for doc in docs], "n_repetitions": len(docs),
+            "registration_modes": sorted({doc.get("registration", {}).get("mode") for doc in docs} - {None}),
+            "optimistic": any(doc.get("optimistic") for doc in docs),
+            "tracker": core_metrics.aggregate_repetitions(docs, part="axes"),
+        }
+        if any("truth" in e for doc in docs for e in doc.get("estimators", {}).values()):
+            entry["truth"] = core_metrics.aggregate_repetitions(docs, part="truth")
+        iso: dict[str, Any] = {}
+        commands = [commanded(d) for d, _ in runs]
+        if commands and all(c is not None for c in commands):
+            names = sorted(set.intersection(*(set(doc.get("estimators", {})) for doc in docs))) + ["__reference__"]
+            for name in names:
+                paths = [_load_path(d, name) for d, _ in runs]
+                if any(p is None for p in paths):
+                    continue
+                iso["tracker" if name == "__reference__" else name] = iso_characteristics(
+                    commands[0], paths, feed, commands=commands)
+        entry["iso9283"] = iso
+        out_groups.append(entry)
+    return json_safe({"fusionctl_version": __version__, "groups": out_groups, "skipped": skipped})

@@ -32,17 +32,41 @@ import polars as pl
 
 from fusionctl import __version__
 from fusionctl.core import elastic, metrics
-from fusionctl.core.identification import (MAX_BOUNDS_SCALE, MAX_CONDITION, REGISTRATION_NAMES, TIME_SHIFT,
-                                           GaugeAlignment, IdentificationResult, align_gauge, bound_violations,
-                                           calibration_values, distinct_poses, format_parameter, identify)
+from fusionctl.core.identification import (
+    MAX_BOUNDS_SCALE,
+    MAX_CONDITION,
+    REGISTRATION_NAMES,
+    TIME_SHIFT,
+    GaugeAlignment,
+    IdentificationResult,
+    align_gauge,
+    bound_violations,
+    calibration_values,
+    distinct_poses,
+    format_parameter,
+    identify,
+)
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.robot import Calibration, RobotSpec, Tool
 from fusionctl.errors import ConfigError, EvaluationError, unknown_choice
 from fusionctl.io.atomic import write_text
-from fusionctl.robots import calibration_to_toml, check_plausible, load_robot
-from fusionctl.stages.evaluate import Q, QD, TARGET_QD, TCP_POSE, RunInputs, _has, _numpy, load_inputs
+from fusionctl.io.schemas import column_family
+from fusionctl.robots import calibration_to_toml, check_plausible
+from fusionctl.stages.inputs import (
+    NO_CALIBRATION,
+    QD,
+    TARGET_QD,
+    TCP_POSE,
+    Q,
+    TrackedRun,
+    column_array,
+    has_columns,
+    load_inputs,
+    resolve_robot,
+)
 
-SMR_TRACKER = ("smr_tracker_x", "smr_tracker_y", "smr_tracker_z")
+SMR_TRACKER = column_family("truth", "smr_tracker_{i}")
+TRUE_TCP = column_family("truth", "tcp_{i}")
 GAUGES = ("auto", "controller", "none")
 MIN_GAUGE_POSES = 6      # distinct standstill poses the gauge (6 parameters from the controller's TCP) needs
 
@@ -76,7 +100,7 @@ class CalibrationData:
 POINT_WINDOW_NS = 20_000_000   # robot samples within +-20 ms of a tracker point's shots belong to it
 
 
-def _static_points(inputs: RunInputs, settle_s: float, min_dwell_s: float, skipped: dict[str, int] | None = None
+def _static_points(inputs: TrackedRun, settle_s: float, min_dwell_s: float, skipped: dict[str, int] | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Per standstill (or tracker point id): mean encoder angles, mean tracker point and,
     when the run has the controller's TCP, its mean position and rotation.
@@ -90,8 +114,8 @@ def _static_points(inputs: RunInputs, settle_s: float, min_dwell_s: float, skipp
 
     robot_file = inputs.rd.aligned_stream("robot")
     t_r = inputs.robot_t
-    q = _numpy(inputs.robot, Q, robot_file)
-    pose = _numpy(inputs.robot, TCP_POSE, robot_file) if _has(inputs.robot, TCP_POSE) else None
+    q = column_array(inputs.robot, Q, robot_file)
+    pose = column_array(inputs.robot, TCP_POSE, robot_file) if has_columns(inputs.robot, TCP_POSE) else None
     t_y, y = inputs.tracker_t, inputs.tracker_xyz
     windows: list[tuple[np.ndarray, np.ndarray]] = []   # (robot rows, tracker rows) per point
     skipped = {} if skipped is None else skipped
@@ -108,7 +132,7 @@ def _static_points(inputs: RunInputs, settle_s: float, min_dwell_s: float, skipp
             sel_r = (t_r >= t0 - POINT_WINDOW_NS) & (t_r <= t1 + POINT_WINDOW_NS)
             windows.append((sel_r, sel_y))
     else:
-        tqd = _numpy(inputs.robot, TARGET_QD, robot_file) if _has(inputs.robot, TARGET_QD) else None
+        tqd = column_array(inputs.robot, TARGET_QD, robot_file) if has_columns(inputs.robot, TARGET_QD) else None
         segs = standstill_segments(t_r * 1e-9, q, target_qd=tqd, min_duration_s=min_dwell_s, margin_s=0.0)
         for sg in segs:
             a, b = sg.t_start_s + settle_s, sg.t_end_s
@@ -141,13 +165,13 @@ def _static_points(inputs: RunInputs, settle_s: float, min_dwell_s: float, skipp
             np.array(ps).reshape(-1, 3) if rpd_ok else None, np.array(Rs).reshape(-1, 3, 3) if rpd_ok else None)
 
 
-def _motion_points(inputs: RunInputs, rate_hz: float, lowpass_hz: float = 20.0
+def _motion_points(inputs: TrackedRun, rate_hz: float, lowpass_hz: float = 20.0
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Tracker samples thinned to ``rate_hz`` with the encoder angles, rates and accelerations
     (zero-phase filtered as the fk estimator's dynamic model) at their times."""
     robot_file = inputs.rd.aligned_stream("robot")
-    q_all = _numpy(inputs.robot, Q, robot_file)
-    qd_all = _numpy(inputs.robot, QD, robot_file) if _has(inputs.robot, QD) else None
+    q_all = column_array(inputs.robot, Q, robot_file)
+    qd_all = column_array(inputs.robot, QD, robot_file) if has_columns(inputs.robot, QD) else None
     t_y, y = inputs.tracker_t, inputs.tracker_xyz
     keep = np.flatnonzero(np.all(np.isfinite(y), axis=1))
     if len(keep) == 0:
@@ -163,7 +187,7 @@ def _motion_points(inputs: RunInputs, rate_hz: float, lowpass_hz: float = 20.0
 
 def calibration_data(run_dirs: Sequence[str | Path], *, settle_s: float = 0.15, min_dwell_s: float = 0.3,
                      motion: bool = False, motion_rate_hz: float = 10.0, motion_weight: float = 0.1,
-                     loaded: dict[Path, RunInputs] | None = None) -> CalibrationData:
+                     loaded: dict[Path, TrackedRun] | None = None) -> CalibrationData:
     """The points of ``run_dirs`` to calibrate on (static averages, and moving samples if asked)."""
     qs, ys, ws, names, qds, qdds = [], [], [], [], [], []
     sq, sp, sR = [], [], []
@@ -225,7 +249,7 @@ class CalibrateResult:
 
 
 def _robot_and_tool(run_dirs: Sequence[str | Path], robot: str | Path | None,
-                    loaded: dict[Path, RunInputs]) -> tuple[RobotSpec, Tool]:
+                    loaded: dict[Path, TrackedRun]) -> tuple[RobotSpec, Tool]:
     robots = {i.info.robot for i in loaded.values()}
     tools = {i.info.tool for i in loaded.values()}
     if robot is None and len(robots) > 1:
@@ -233,7 +257,9 @@ def _robot_and_tool(run_dirs: Sequence[str | Path], robot: str | Path | None,
     if len(tools) > 1:
         raise ConfigError(f"the runs name different tools ({', '.join(sorted(tools))}); calibrate them separately")
     first = next(iter(loaded.values()))
-    return (load_robot(robot) if robot is not None else first.spec), first.tool
+    if robot is None:
+        return first.spec, first.tool
+    return resolve_robot(first.info, robot=robot, calibration=NO_CALIBRATION).spec, first.tool
 
 
 def _stats(err: np.ndarray) -> dict[str, Any] | None:
@@ -272,8 +298,8 @@ def validate_calibration(cal: Calibration, run_dirs: Sequence[str | Path], *, sp
     for d in run_dirs:
         inputs = load_inputs(d, calibration="none")   # validation is scoring: it may read the truth
         robot_file = inputs.rd.aligned_stream("robot")
-        q_motor = _numpy(inputs.robot, Q, robot_file)
-        qd = _numpy(inputs.robot, QD, robot_file) if _has(inputs.robot, QD) else None
+        q_motor = column_array(inputs.robot, Q, robot_file)
+        qd = column_array(inputs.robot, QD, robot_file) if has_columns(inputs.robot, QD) else None
         t_s = (inputs.robot_t - inputs.robot_t[0]) * 1e-9
         doc: dict[str, Any] = {"run": inputs.name, "path": inputs.info.path, "feed_mm_s": inputs.info.feed_mm_s,
                                "tracker_moved": False}
@@ -301,12 +327,12 @@ def validate_calibration(cal: Calibration, run_dirs: Sequence[str | Path], *, sp
                     refit = entry["smr_vs_tracker_refit"]["3d"]["rmse_m"]
                     doc["tracker_moved"] = bool(reused > MOVED_FACTOR * max(refit, MOVED_FLOOR_M))
             if inputs.truth is not None and all(c in inputs.truth.columns for c in SMR_TRACKER):
-                tt = inputs.truth["t_ns"].cast(pl.Int64).to_numpy()
+                tt = inputs.truth["t_ns"].cast(pl.Int64).tocolumn_array()
                 qt, vt = metrics.interpolate(inputs.robot_t, q, tt)
                 pb, tcp = smr_base(qt[vt])
-                entry["smr_vs_truth"] = _stats(to_tracker(pb, T) - _numpy(inputs.truth, SMR_TRACKER,
+                entry["smr_vs_truth"] = _stats(to_tracker(pb, T) - column_array(inputs.truth, SMR_TRACKER,
                                                                           inputs.rd.truth)[vt])
-                entry["tcp_vs_truth_base"] = _stats(tcp - _numpy(inputs.truth, ("tcp_x", "tcp_y", "tcp_z"),
+                entry["tcp_vs_truth_base"] = _stats(tcp - column_array(inputs.truth, TRUE_TCP,
                                                                  inputs.rd.truth)[vt])
             doc[label] = entry
         out.append(doc)

@@ -157,7 +157,7 @@ def test_run_calibrate_and_registration_never_open_the_truth(sim_runs, tmp_path,
         res = CliRunner().invoke(cli, ["run", str(where["triangle"]), "-e", "rpd", "-e", "fk", "-e", "complementary",
                                        "-e", "ekf", "-e", "ekf-elastic", "--calibration", str(out / "cal.toml")])
         assert res.exit_code == 0, res.output
-        from fusionctl.stages.evaluate import fit_registration_runs
+        from fusionctl.stages.registration import fit_registration_runs
 
         fit = fit_registration_runs([where["calibration"]], source="rpd")
         return (out / "cal.toml").read_text(), {
@@ -191,7 +191,7 @@ def test_the_guard_is_not_vacuous(sim_runs, tmp_path, monkeypatch):
     shutil.copytree(sim_runs["triangle"], run)
     guard = TruthGuard()
     guard.install(monkeypatch)
-    from fusionctl.stages.evaluate import load_inputs
+    from fusionctl.stages.inputs import load_inputs
 
     with pytest.raises((PermissionError, FusionError), match="off limits"):
         load_inputs(run)

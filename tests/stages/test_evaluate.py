@@ -6,19 +6,20 @@ import shutil
 import numpy as np
 import polars as pl
 import pytest
-from tests.support.slow import slow_setup
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from tests.support.evaluation_synth import CENTRE, make_run
 from fusionctl.cli import cli
 from fusionctl.core import metrics
 from fusionctl.core.robot import Calibration
 from fusionctl.errors import EvaluationError
 from fusionctl.io.parquet import read_table, write_table
 from fusionctl.robots import calibration_to_toml
-from fusionctl.stages.evaluate import evaluate_run, fit_registration_runs, summarize_campaign
 from fusionctl.rundir import RunDir
+from fusionctl.stages.evaluate import campaign_summary, evaluate_run
+from fusionctl.stages.registration import fit_registration_runs
+from tests.support.evaluation_synth import CENTRE, make_run
+from tests.support.slow import slow_setup
 
 
 @pytest.fixture(scope="module")
@@ -134,7 +135,7 @@ def test_self_and_leave_one_out_modes_say_what_was_fitted(campaign, tmp_path):
 def test_campaign_summary_averages_repetitions(campaign, tmp_path):
     root, _ = fresh(campaign, tmp_path)
     docs = [evaluate_run(root / f"tri{r}") for r in (1, 2, 3)]
-    s = summarize_campaign([root / f"tri{r}" for r in (1, 2, 3)])
+    s = campaign_summary([root / f"tri{r}" for r in (1, 2, 3)])
     g = s["groups"][0]
     assert (g["path"], g["feed_mm_s"], g["n_repetitions"]) == ("triangle", 50.0, 3)
     rmse = [d["estimators"]["near"]["axes"]["x"]["rmse_m"] for d in docs]
@@ -216,7 +217,8 @@ def test_a_tracker_point_export_is_averaged_per_point(campaign, tmp_path):
     root, made = fresh(campaign, tmp_path, ("cal",))
     trk = root / "cal" / "aligned" / "tracker.parquet"
     df, _ = read_table(trk)
-    from fusionctl.stages.evaluate import load_inputs, robot_standstills
+    from fusionctl.stages.inputs import load_inputs
+    from fusionctl.stages.registration import robot_standstills
 
     segs = robot_standstills(load_inputs(root / "cal"))
     t = df["t_ns"].to_numpy() * 1e-9

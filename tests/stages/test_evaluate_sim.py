@@ -15,12 +15,13 @@ import tomli_w
 from scipy.spatial.transform import Rotation
 
 from fusionctl.io.parquet import read_table
+from fusionctl.rundir import RunDir
 from fusionctl.sim import simulate_campaign
 from fusionctl.stages.calibrate import calibrate_runs
-from fusionctl.stages.evaluate import evaluate_run, fit_registration_runs
+from fusionctl.stages.evaluate import evaluate_run
 from fusionctl.stages.ingest import ingest_run
+from fusionctl.stages.registration import fit_registration_runs
 from fusionctl.stages.run import run_estimator
-from fusionctl.rundir import RunDir
 
 pytestmark = pytest.mark.slow
 
