@@ -327,7 +327,7 @@ def validate_calibration(cal: Calibration, run_dirs: Sequence[str | Path], *, sp
                     refit = entry["smr_vs_tracker_refit"]["3d"]["rmse_m"]
                     doc["tracker_moved"] = bool(reused > MOVED_FACTOR * max(refit, MOVED_FLOOR_M))
             if inputs.truth is not None and all(c in inputs.truth.columns for c in SMR_TRACKER):
-                tt = inputs.truth["t_ns"].cast(pl.Int64).tocolumn_array()
+                tt = inputs.truth["t_ns"].cast(pl.Int64).to_numpy()
                 qt, vt = metrics.interpolate(inputs.robot_t, q, tt)
                 pb, tcp = smr_base(qt[vt])
                 entry["smr_vs_truth"] = _stats(to_tracker(pb, T) - column_array(inputs.truth, SMR_TRACKER,

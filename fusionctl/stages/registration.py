@@ -170,7 +170,7 @@ def source_poses(inputs: TrackedRun, source: str) -> SourcePoses:
     if source == "truth":
         if inputs.truth is None:
             raise EvaluationError("source 'truth' needs truth.parquet (simulated runs only)", file=inputs.rd.truth)
-        tt = inputs.truth["t_ns"].cast(pl.Int64).tocolumn_array()
+        tt = inputs.truth["t_ns"].cast(pl.Int64).to_numpy()
         q = column_array(inputs.truth, TRUE_Q, inputs.rd.truth)
         tcp = column_array(inputs.truth, TRUE_TCP, inputs.rd.truth)
         true_cal = _true_calibration(inputs)

@@ -184,7 +184,8 @@ def test_degenerate_fit_and_foreign_calibration_fail_cleanly(campaign, tmp_path)
     cal = tmp_path / "ur10.toml"
     cal.write_text(calibration_to_toml(Calibration(robot="ur10")))
     res = runner.invoke(cli, ["evaluate", str(root / "tri1"), "--source", "fk", "--calibration", str(cal)])
-    assert res.exit_code == 1 and "calibration is for robot 'ur10'" in res.output and "ur10.toml" in res.output
+    # a config problem (stages.inputs.resolve_robot's policy): exit 2, as in `fusionctl run`
+    assert res.exit_code == 2 and "calibration is for robot 'ur10'" in res.output and "ur10.toml" in res.output
     assert not (root / "tri1" / "evaluation").exists()
     # a run that moves along one line only: the rotation about it is unobservable
     line = make_run(tmp_path / "line", seed=5, waypoints=CENTRE + np.array([[0, 0, 0], [0.08, 0, 0], [0, 0, 0]]))
