@@ -163,6 +163,8 @@ def check_plausible(cal: Calibration, path: Path | None = None) -> None:
     `fusionctl calibrate` may write (core.identification.BOUNDS x MAX_BOUNDS_SCALE), or a
     negative compliance. What every calibration file read passes, and what calibrate
     checks before it writes one."""
+    # Not a cycle: core.identification pulls in pinocchio (through core.kinematics), which
+    # loading a robot model or a tool file does not need.
     from fusionctl.core.identification import MAX_BOUNDS_SCALE, bound_violations, calibration_values, parameter_kind
 
     values = calibration_values(cal)
