@@ -32,38 +32,17 @@ import polars as pl
 
 from fusionctl import __version__
 from fusionctl.core import elastic, metrics
-from fusionctl.core.identification import (
-    MAX_BOUNDS_SCALE,
-    MAX_CONDITION,
-    REGISTRATION_NAMES,
-    TIME_SHIFT,
-    GaugeAlignment,
-    IdentificationResult,
-    align_gauge,
-    bound_violations,
-    calibration_values,
-    distinct_poses,
-    format_parameter,
-    identify,
-)
+from fusionctl.core.identification import (MAX_BOUNDS_SCALE, MAX_CONDITION, REGISTRATION_NAMES, TIME_SHIFT,
+                                           GaugeAlignment, IdentificationResult, align_gauge, bound_violations,
+                                           calibration_values, distinct_poses, format_parameter, identify)
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.robot import Calibration, RobotSpec, Tool
 from fusionctl.errors import ConfigError, EvaluationError, unknown_choice
 from fusionctl.io.atomic import write_text
 from fusionctl.io.schemas import column_family
 from fusionctl.robots import calibration_to_toml, check_plausible
-from fusionctl.stages.inputs import (
-    NO_CALIBRATION,
-    QD,
-    TARGET_QD,
-    TCP_POSE,
-    Q,
-    TrackedRun,
-    column_array,
-    has_columns,
-    load_inputs,
-    resolve_robot,
-)
+from fusionctl.stages.inputs import (NO_CALIBRATION, Q, QD, TARGET_QD, TCP_POSE, TrackedRun, column_array,
+                                     has_columns, load_inputs, resolve_robot)
 
 SMR_TRACKER = column_family("truth", "smr_tracker_{i}")
 TRUE_TCP = column_family("truth", "tcp_{i}")

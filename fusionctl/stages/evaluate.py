@@ -39,22 +39,9 @@ from fusionctl.io.schemas import column_family
 from fusionctl.jsonsafe import json_safe
 from fusionctl.report.aggregate import iso_characteristics, summarize_campaign
 from fusionctl.rundir import RunDir
-from fusionctl.stages.inputs import (
-    TARGET_Q,
-    TARGET_TCP,
-    XYZ,
-    TrackedRun,
-    column_array,
-    has_columns,
-    load_inputs,
-)
+from fusionctl.stages.inputs import TARGET_Q, TARGET_TCP, XYZ, TrackedRun, column_array, has_columns, load_inputs
 from fusionctl.stages.registration import (
-    MODES,
-    SOURCES,
-    RegistrationFit,
-    nominal_registration,
-    resolve_registration,
-    source_poses,
+    MODES, SOURCES, RegistrationFit, nominal_registration, resolve_registration, source_poses,
 )
 
 __all__ = ["MODES", "SOURCES", "EstimatorScore", "RunMetrics", "TrackerReference", "campaign_summary", "commanded_path", "evaluate_run",

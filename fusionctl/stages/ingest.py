@@ -39,18 +39,11 @@ from fusionctl.io import detect, schemas
 from fusionctl.io.atomic import RUN_LOCK, atomic_group, clean_temporaries, dir_lock
 from fusionctl.io.digest import sha256_of
 from fusionctl.io.outputs import check_output
-from fusionctl.io.parquet import (
-    read_metadata,
-    read_table,
-    sink_table,
-    write_batches,
-    write_table,
-)
+from fusionctl.io.parquet import read_metadata, read_table, sink_table, write_batches, write_table
 from fusionctl.io.stream import Stream
 from fusionctl.rundir import DEFAULT_TOOL, DEVICE_NAMES, RunDir, RunInfo, read_run_toml
 from fusionctl.stages.inputs import resolve_robot, toml_text
-from fusionctl.stages.poses import DEVICE as POSE_DEVICE
-from fusionctl.stages.poses import ingest_pose_table
+from fusionctl.stages.poses import DEVICE as POSE_DEVICE, ingest_pose_table
 
 DEFAULT_RATES = (100.0, 490.0, 500.0)
 MAX_VIEW_RATE_HZ = 10_000.0      # the fastest clock of any device (Xsens SampleTimeFine ticks)

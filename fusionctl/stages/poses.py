@@ -25,28 +25,11 @@ import tomli_w
 from fusionctl import __version__
 from fusionctl.config import config_hash, load_toml
 from fusionctl.core.kinematics import RobotKinematics
-from fusionctl.core.pose_calibration import (
-    LOSSES,
-    PoseData,
-    PoseFit,
-    PoseFitOptions,
-    Selection,
-    fit_pose_table,
-    nominal_score,
-    parameter_names,
-    repeat_groups,
-    repeatability,
-    residual_table,
-    score,
-)
+from fusionctl.core.pose_calibration import (LOSSES, PoseData, PoseFit, PoseFitOptions, Selection, fit_pose_table,
+                                             nominal_score, parameter_names, repeat_groups, repeatability,
+                                             residual_table, score)
 from fusionctl.core.robot import RobotSpec, Tool
-from fusionctl.errors import (
-    ConfigError,
-    DataError,
-    EvaluationError,
-    ReportError,
-    unknown_choice,
-)
+from fusionctl.errors import ConfigError, DataError, EvaluationError, ReportError, unknown_choice
 from fusionctl.io import detect
 from fusionctl.io.atomic import atomic_dir, atomic_path, write_text
 from fusionctl.io.digest import sha256_of

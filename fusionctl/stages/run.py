@@ -21,21 +21,8 @@ import numpy as np
 import polars as pl
 
 from fusionctl.config import config_hash, key_line
-from fusionctl.errors import (
-    ConfigError,
-    DataError,
-    EstimatorError,
-    FusionError,
-    nearest,
-)
-from fusionctl.estimators import (
-    AlignedRun,
-    Estimate,
-    Registry,
-    RobotContext,
-    config_to_dict,
-)
-from fusionctl.estimators import registry as _registry
+from fusionctl.errors import ConfigError, DataError, EstimatorError, FusionError, nearest
+from fusionctl.estimators import AlignedRun, Estimate, Registry, RobotContext, config_to_dict, registry as _registry
 from fusionctl.io.digest import file_sha256
 from fusionctl.io.outputs import check_output
 from fusionctl.io.parquet import read_table, write_table
