@@ -15,6 +15,9 @@ import numpy as np
 import tomli_w
 
 from fusionctl.config import load_toml
+from fusionctl.core.calibration_parameters import (
+    MAX_BOUNDS_SCALE, bound_violations, calibration_values, parameter_kind,
+)
 from fusionctl.core.robot import (
     N_JOINTS, Calibration, DHTable, JointLimits, LinkInertial, OpticalSensor, RobotSpec, Tool,
     cylinder_inertia, pose_matrix,
@@ -163,8 +166,6 @@ def check_plausible(cal: Calibration, path: Path | None = None) -> None:
     `fusionctl calibrate` may write (core.calibration_parameters.BOUNDS x MAX_BOUNDS_SCALE), or a
     negative compliance. What every calibration file read passes, and what calibrate
     checks before it writes one."""
-    from fusionctl.core.calibration_parameters import (MAX_BOUNDS_SCALE, bound_violations, calibration_values,
-                                                       parameter_kind)
 
     values = calibration_values(cal)
     bad = bound_violations(values, smr_prior=np.zeros(3), scale=MAX_BOUNDS_SCALE)
