@@ -17,7 +17,6 @@ import polars as pl
 from scipy.spatial.transform import Rotation
 
 from fusionctl.core import paths
-from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.metrics import interpolate_rotations
 from fusionctl.core.registration import tracker_to_tcp
 from fusionctl.errors import FusionError
@@ -32,8 +31,8 @@ from fusionctl.report.model import (
     Trace,
     estimator_order,
 )
-from fusionctl.robots import load_calibration, load_robot, load_tool
 from fusionctl.rundir import RunDir, read_run_toml
+from fusionctl.runinputs import Q, TCP_POSE, resolve_robot
 
 CHAIN_FRAMES = ("universe", "link1", "link2", "link3", "link4", "link5", "link6", "flange", "tool")
 CHAIN_HZ = 25.0          # kinematic chain in the recording, frames per second
@@ -48,13 +47,6 @@ def _xyz(df, prefix: str = "") -> np.ndarray:
     cols = [f"{prefix}{a}" for a in "xyz"]
     return np.column_stack([df[c].cast(float).fill_null(np.nan).to_numpy() for c in cols])
 
-
-def _kinematics(info, root: Path):
-    """RobotKinematics of the run's robot model (+ calibration, tool); errors propagate."""
-    robot = load_robot(info.model_ref(info.robot))
-    cal = load_calibration(info.calibration, robot=robot.name) if info.calibration else None
-    tool = load_tool(info.model_ref(info.tool))
-    return RobotKinematics(robot, cal, tool)
 
 
 def load_run(run_dir: str | Path) -> RunData:
@@ -174,12 +166,12 @@ def load_run(run_dir: str | Path) -> RunData:
     # kinematics for the tracker's SMR->TCP map and the recording's chain
     kin = None
     try:
-        kin = _kinematics(info, root)
+        kin = resolve_robot(info).kinematics()
     except FusionError as exc:
         data.warnings.append(f"Robot model not loaded ({exc}); the recording has no kinematic chain.")
     robot_df = aligned.get("robot", (None, None))[0]
-    if robot_df is not None and kin is not None and all(f"actual_q_{i}" in robot_df.columns for i in range(6)):
-        q = np.column_stack([robot_df[f"actual_q_{i}"].to_numpy() for i in range(6)])
+    if robot_df is not None and kin is not None and all(c in robot_df.columns for c in Q):
+        q = np.column_stack([robot_df[c].to_numpy() for c in Q])
         tq = secs(robot_df["t_ns"].to_numpy())
         sl = analysis.decimate(len(tq), max(2, int((tq[-1] - tq[0]) * CHAIN_HZ)) if len(tq) > 1 else 1)
         frames = np.stack([kin.positions(q[sl], f) for f in CHAIN_FRAMES], axis=1)
@@ -306,8 +298,8 @@ def _tool_rotations(data: RunData, aligned: dict, kin, source: str, t_query_ns: 
     if robot is None:
         return None
     t_ns = robot["t_ns"].to_numpy().astype(np.int64)
-    has_rv = all(f"actual_TCP_pose_{i}" in robot.columns for i in (3, 4, 5))
-    has_q = kin is not None and all(f"actual_q_{i}" in robot.columns for i in range(6))
+    has_rv = all(c in robot.columns for c in TCP_POSE[3:])
+    has_q = kin is not None and all(c in robot.columns for c in Q)
     if source == "rpd" and has_rv or (not has_q and has_rv):
         rv = np.column_stack([robot[f"actual_TCP_pose_{i}"].cast(float).fill_null(np.nan).to_numpy()
                               for i in (3, 4, 5)])
@@ -317,7 +309,7 @@ def _tool_rotations(data: RunData, aligned: dict, kin, source: str, t_query_ns: 
     elif has_q:
         # every 5th sample (100 Hz): the tool orientation changes slowly, slerp in between
         sl = slice(None, None, 5)
-        q = np.column_stack([robot[f"actual_q_{i}"].to_numpy() for i in range(6)])[sl]
+        q = np.column_stack([robot[c].to_numpy() for c in Q])[sl]
         t_ns = t_ns[sl]
         R = kin.poses(q, "tool")[:, :3, :3]
     else:

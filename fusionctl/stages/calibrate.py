@@ -42,7 +42,7 @@ from fusionctl.errors import ConfigError, EvaluationError, unknown_choice
 from fusionctl.io.atomic import write_text
 from fusionctl.io.schemas import column_family
 from fusionctl.robots import calibration_to_toml, check_plausible
-from fusionctl.stages.inputs import (NO_CALIBRATION, Q, QD, TARGET_QD, TCP_POSE, TrackedRun, column_array,
+from fusionctl.runinputs import (NO_CALIBRATION, Q, QD, TARGET_QD, TCP_POSE, TrackedRun, column_array,
                                      has_columns, load_inputs, resolve_robot)
 
 SMR_TRACKER = column_family("truth", "smr_tracker_{i}")

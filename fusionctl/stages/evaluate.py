@@ -39,7 +39,7 @@ from fusionctl.io.schemas import column_family
 from fusionctl.jsonsafe import json_safe
 from fusionctl.report.aggregate import iso_characteristics, summarize_campaign
 from fusionctl.rundir import RunDir
-from fusionctl.stages.inputs import TARGET_Q, TARGET_TCP, XYZ, TrackedRun, column_array, has_columns, load_inputs
+from fusionctl.runinputs import TARGET_Q, TARGET_TCP, XYZ, TrackedRun, column_array, has_columns, load_inputs
 from fusionctl.stages.registration import (
     MODES, SOURCES, RegistrationFit, nominal_registration, resolve_registration, source_poses,
 )

@@ -42,7 +42,7 @@ from fusionctl.io.outputs import check_output
 from fusionctl.io.parquet import read_metadata, read_table, sink_table, write_batches, write_table
 from fusionctl.io.stream import Stream
 from fusionctl.rundir import DEFAULT_TOOL, DEVICE_NAMES, RunDir, RunInfo, read_run_toml
-from fusionctl.stages.inputs import resolve_robot, toml_text
+from fusionctl.runinputs import resolve_robot, toml_text
 from fusionctl.stages.poses import DEVICE as POSE_DEVICE, ingest_pose_table
 
 DEFAULT_RATES = (100.0, 490.0, 500.0)

@@ -38,7 +38,7 @@ from fusionctl.errors import ConfigError, DataError
 from fusionctl.io.atomic import write_text
 from fusionctl.io.parquet import read_table
 from fusionctl.io.schemas import column_family
-from fusionctl.stages.inputs import TARGET_QD, XYZ, Q, column_array, run_inputs
+from fusionctl.runinputs import TARGET_QD, XYZ, Q, column_array, run_inputs
 
 # sensor -> (aligned stream, its columns (schemas/<stream>.toml), unit)
 CHANNELS: dict[str, tuple[str, tuple[str, ...], str]] = {

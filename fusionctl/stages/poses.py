@@ -37,7 +37,7 @@ from fusionctl.io.parquet import read_table, write_table
 from fusionctl.io.poses import JOINTS, rotations
 from fusionctl.robots import calibration_to_toml, load_calibration, load_robot
 from fusionctl.rundir import RunDir, RunInfo, read_run_toml
-from fusionctl.stages.inputs import resolve_robot, toml_text
+from fusionctl.runinputs import resolve_robot, toml_text
 
 DEVICE = "poses"
 

@@ -39,7 +39,7 @@ from fusionctl.io.digest import update_with_file
 from fusionctl.io.schemas import column_family
 from fusionctl.robots import load_calibration
 from fusionctl.rundir import RunDir, RunInfo, read_run_toml
-from fusionctl.stages.inputs import (
+from fusionctl.runinputs import (
     QD, TARGET_QD, TCP_POSE, Q, TrackedRun, column_array, has_columns, load_calibration_for, load_inputs,
 )
 

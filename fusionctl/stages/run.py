@@ -28,7 +28,7 @@ from fusionctl.io.outputs import check_output
 from fusionctl.io.parquet import read_table, write_table
 from fusionctl.rundir import RunDir, RunInfo, read_run_toml
 from fusionctl.stages.ingest import robot_sample, tool_warnings
-from fusionctl.stages.inputs import resolve_robot
+from fusionctl.runinputs import resolve_robot
 
 # Per estimator run: generous (the filterpy reference EKF takes ~18 min for one hour at 500 Hz,
 # docs/ekf.md); a plugin that hangs fails after it instead of blocking a campaign forever.

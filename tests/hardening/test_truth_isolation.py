@@ -192,7 +192,7 @@ def test_the_guard_is_not_vacuous(sim_runs, tmp_path, monkeypatch):
     shutil.copytree(sim_runs["triangle"], run)
     guard = TruthGuard()
     guard.install(monkeypatch)
-    from fusionctl.stages.inputs import load_inputs
+    from fusionctl.runinputs import load_inputs
 
     with pytest.raises((PermissionError, FusionError), match="off limits"):
         load_inputs(run)

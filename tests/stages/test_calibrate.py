@@ -24,7 +24,7 @@ from fusionctl.io.parquet import read_table, write_table
 from fusionctl.robots import calibration_to_toml, load_calibration, load_robot, load_tool
 from fusionctl.stages import calibrate as calibrate_stage
 from fusionctl.stages.calibrate import calibrate_runs
-from fusionctl.stages.inputs import load_inputs
+from fusionctl.runinputs import load_inputs
 from fusionctl.stages.registration import robot_standstills
 
 Q0 = np.array([0.0, -1.6, 1.6, -1.57, -1.57, 0.0])

@@ -218,7 +218,7 @@ def test_a_tracker_point_export_is_averaged_per_point(campaign, tmp_path):
     root, made = fresh(campaign, tmp_path, ("cal",))
     trk = root / "cal" / "aligned" / "tracker.parquet"
     df, _ = read_table(trk)
-    from fusionctl.stages.inputs import load_inputs
+    from fusionctl.runinputs import load_inputs
     from fusionctl.stages.registration import robot_standstills
 
     segs = robot_standstills(load_inputs(root / "cal"))

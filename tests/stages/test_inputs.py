@@ -1,4 +1,4 @@
-"""The one run context (stages/inputs.py): every stage resolves the robot the same way, with
+"""The one run context (runinputs.py): every stage resolves the robot the same way, with
 one error policy (a robot, tool or calibration problem is a ConfigError: exit 2), and the
 seams around it (column names from schemas/, the file digest, score_run)."""
 
@@ -24,7 +24,7 @@ from fusionctl.robots import calibration_to_toml
 from fusionctl.rundir import RunDir, read_run_toml
 from fusionctl.sim.truth import true_robot
 from fusionctl.stages.evaluate import score_run, tracker_reference
-from fusionctl.stages.inputs import load_inputs, resolve_robot, run_inputs
+from fusionctl.runinputs import load_inputs, resolve_robot, run_inputs
 from fusionctl.stages.registration import read_registration, source_poses
 from tests.support import REAL
 from tests.support.evaluation_synth import make_run
