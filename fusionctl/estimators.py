@@ -1,340 +1,41 @@
-"""The estimator plugin API and its registry (entry-point group ``fusionctl.estimators``).
+"""The estimator registry (entry-point group ``fusionctl.estimators``) and the one path that calls a plugin.
 
-An estimator is a class with a ``name``, a ``version``, the aligned ``requires`` streams
-it reads, a frozen dataclass ``Config`` (every field with a default and
-``metadata={"unit": ..., "doc": ...}``, see :func:`param`) and
-``run(aligned, robot, config) -> Estimate``. Built-ins in ``plugins/fusionctl_estimators``
-register through the same entry-point group as a third-party package::
-
-    [project.entry-points."fusionctl.estimators"]
-    mine = "my_package.module:MyEstimator"
-
-``registry()`` builds a fresh :class:`Registry` from the installed entry points (or the
-ones given). Plugins are imported lazily, on first use; one that cannot be imported,
-or that does not satisfy the API, is listed as broken with its error instead of
-breaking the others.
+Plugins are written against :mod:`fusionctl.plugin` (the public surface, API version 2).
+``registry()`` builds a fresh :class:`Registry` from the installed entry points (read
+through :func:`fusionctl.registry.entry_points`) or the ones given. Plugins are imported
+lazily, on first use; one that cannot be imported, or that does not satisfy the API, is
+listed as broken with its error instead of breaking the others. :func:`call_estimator`
+runs a plugin class on one :class:`~fusionctl.plugin.RunContext`, the deprecated API-1
+signature ``run(aligned, robot, config)`` included.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib.metadata as metadata
+import inspect
 import json
-import re
-from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
-from pathlib import Path
+import sys
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
-import numpy as np
-import polars as pl
-
+from fusionctl import registry as entry_point_registry
 from fusionctl.config import build_config, field_info
-from fusionctl.core.kinematics import RobotKinematics
-from fusionctl.core.robot import N_JOINTS, Calibration, RobotSpec, Tool
-from fusionctl.errors import EstimatorError, nearest, unknown_choice
-from fusionctl.rundir import RunInfo
+from fusionctl.errors import EstimatorError, unknown_choice
+# the plugin-facing types, also importable from here as before the plugin surface existed
+from fusionctl.plugin import (
+    API_VERSION, DEFAULT_WORKSPACE_M, QUATERNION_COLUMNS, RESERVED_COLUMNS, WORKSPACE_REACHES,
+    AlignedRun, Estimate, RobotContext, RunContext, _json_default, param, workspace_radius_m,
+)
 
-GROUP = "fusionctl.estimators"
-RESERVED_COLUMNS = ("t_ns", "x", "y", "z", "cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz",
-                    *(f"q_{i}" for i in range(N_JOINTS)), "qw", "qx", "qy", "qz")
-QUATERNION_COLUMNS = ("qw", "qx", "qy", "qz")
-_COV_INDEX = (("cov_xx", 0, 0), ("cov_xy", 0, 1), ("cov_xz", 0, 2),
-              ("cov_yy", 1, 1), ("cov_yz", 1, 2), ("cov_zz", 2, 2))
-_DIAG_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
+GROUP = entry_point_registry.ESTIMATORS
+LEGACY_API_VERSION = 1     # ``run(self, aligned, robot, config)``, no ``api_version`` attribute
 
 
-def param(default: Any, *, unit: str = "", doc: str = "") -> Any:
-    """A config field with a default, a unit and a one-line doc (shown by ``fusionctl plugins``)."""
-    if isinstance(default, (list, dict, set)):
-        raise TypeError("config defaults must be immutable: use a tuple")
-    return field(default=default, metadata={"unit": unit, "doc": doc})
-
-
-# --- what an estimator sees ---------------------------------------------------------------
-
-@dataclass(frozen=True)
-class AlignedRun:
-    """One ingested run as an estimator sees it.
-
-    ``streams`` maps a stream name (``robot``, ``imu``, ``optical``, ``tracker``, and the
-    resampled views ``resampled_<rate>hz``) to the table of ``aligned/<name>.parquet``:
-    every sample, ``t_ns`` (int64 ns) on the reference (robot controller) clock, columns
-    as in docs/architecture.md. The stage loads tables lazily, on first access; tests
-    may pass a plain dict.
-    """
-
-    name: str
-    root: Path
-    info: RunInfo | None
-    streams: Mapping[str, pl.DataFrame]
-    timing: Mapping[str, Any] = field(default_factory=dict)
-
-    def has(self, name: str) -> bool:
-        return name in self.streams
-
-    def stream(self, name: str) -> pl.DataFrame:
-        """The aligned table ``name``; EstimatorError naming the stream when the run lacks it."""
-        if name not in self.streams:
-            have = sorted(self.streams)
-            hint = nearest(name, have)
-            tip = f" Did you mean '{hint}'?" if hint else ""
-            raise EstimatorError(f"run '{self.name}' has no aligned stream '{name}' "
-                                 f"(has: {', '.join(have) or 'none'}).{tip}",
-                                 file=Path(self.root) / "aligned" / f"{name}.parquet")
-        return self.streams[name]
-
-    def t_ns(self, name: str) -> np.ndarray:
-        """The ``t_ns`` column of stream ``name`` as int64 nanoseconds (reference clock)."""
-        df = self.stream(name)
-        if "t_ns" not in df.columns:
-            raise EstimatorError(f"stream '{name}' has no t_ns column", file=self._file(name))
-        t = df["t_ns"]
-        if t.null_count():
-            raise EstimatorError(f"stream '{name}' has null timestamps", file=self._file(name), column="t_ns")
-        return t.cast(pl.Int64).to_numpy()
-
-    def columns(self, name: str, columns: Iterable[str]) -> np.ndarray:
-        """Columns of stream ``name`` as a float64 array (N, k).
-
-        A missing column is named (with the nearest existing one); a null or NaN value is
-        reported with the stream, column and reference time of its first occurrence.
-        """
-        df = self.stream(name)
-        columns = list(columns)
-        for c in columns:
-            if c not in df.columns:
-                hint = nearest(c, df.columns)
-                tip = f" Did you mean '{hint}'?" if hint else ""
-                raise EstimatorError(f"stream '{name}' has no column '{c}'.{tip}", file=self._file(name))
-        out = np.empty((df.height, len(columns)))
-        for j, c in enumerate(columns):
-            col = df[c]
-            if col.null_count():
-                self._bad_value(name, c, int(col.is_null().arg_max()), "null")
-            try:
-                out[:, j] = col.cast(pl.Float64).to_numpy()
-            except pl.exceptions.PolarsError:
-                raise EstimatorError(f"stream '{name}' column '{c}' is not numeric ({col.dtype})",
-                                     file=self._file(name)) from None
-            bad = ~np.isfinite(out[:, j])
-            if bad.any():
-                self._bad_value(name, c, int(np.argmax(bad)), "NaN" if np.isnan(out[bad, j][0]) else "infinite")
-        return out
-
-    def _file(self, name: str) -> Path:
-        return Path(self.root) / "aligned" / f"{name}.parquet"
-
-    def seconds_since_start(self, t_ns: int | None, stream: str) -> float | None:
-        """``t_ns`` (reference clock) as seconds since the run's start (the robot stream's first
-        sample, else ``stream``'s), as the reports give times; None for None."""
-        if t_ns is None:
-            return None
-        first = self.streams["robot" if "robot" in self.streams else stream]["t_ns"]
-        return (int(t_ns) - int(first.min())) * 1e-9 if len(first) else None
-
-    def _bad_value(self, name: str, column: str, row: int, what: str) -> None:
-        df = self.streams[name]
-        t = df["t_ns"][row] if "t_ns" in df.columns else None
-        raise EstimatorError(f"{what} value in input stream '{name}' (row {row}; t = seconds since the run's start)",
-                             file=self._file(name), column=column, time_s=self.seconds_since_start(t, name))
-
-
-@dataclass(frozen=True)
-class RobotContext:
-    """The robot an estimator works with.
-
-    ``spec`` is the nominal model named by run.toml (or ``--robot``), ``calibration`` the
-    DH deltas applied (None for the nominal model), ``tool`` the sensing unit, and
-    ``kinematics`` the Pinocchio model of ``spec`` with ``calibration`` applied and the
-    tool frames (flange, tool, imu, os1, os2, smr). ``RobotKinematics`` is not
-    thread-safe: an estimator that runs threads builds its own with :meth:`new_kinematics`.
-    """
-
-    spec: RobotSpec
-    calibration: Calibration | None
-    tool: Tool
-    kinematics: RobotKinematics
-    calibration_file: Path | None = None
-
-    @classmethod
-    def build(cls, spec: RobotSpec, tool: Tool, calibration: Calibration | None = None, *,
-              calibration_file: Path | None = None) -> RobotContext:
-        return cls(spec=spec, calibration=calibration, tool=tool,
-                   kinematics=RobotKinematics(spec, calibration, tool), calibration_file=calibration_file)
-
-    @property
-    def workspace_m(self) -> float:
-        """The radius about the base (m) a TCP estimate must lie within: ``WORKSPACE_REACHES``
-        times the arm's reach (the sum of its DH |a| and |d| plus the tool's offset)."""
-        return workspace_radius_m(self.spec, self.tool)
-
-    def new_kinematics(self, *, calibrated: bool = True) -> RobotKinematics:
-        """A fresh model (own Pinocchio data); ``calibrated=False`` gives the nominal one."""
-        return RobotKinematics(self.spec, self.calibration if calibrated else None, self.tool)
-
-
-# A TCP estimate this many arm reaches from the base is no position of the tool but a numeric
-# failure (a diverged filter, a unit error); scoring it gives overflows and null metrics.
-WORKSPACE_REACHES = 3.0
-DEFAULT_WORKSPACE_M = 10.0     # without a robot: beyond the reach of any arm of the lab
-
-
-def workspace_radius_m(spec: RobotSpec, tool: Tool | None = None) -> float:
-    """``WORKSPACE_REACHES`` x (sum of the DH |a| and |d| + the tool's TCP offset), in m."""
-    a, d, _, _ = spec.dh.as_arrays()
-    reach = float(np.abs(a).sum() + np.abs(d).sum())
-    if tool is not None:
-        reach += float(np.linalg.norm(np.asarray(tool.T_flange_tool)[:3, 3]))
-    return WORKSPACE_REACHES * reach
-
-
-# --- what an estimator returns ------------------------------------------------------------
-
-@dataclass
-class Estimate:
-    """An estimated TCP trajectory.
-
-    t_ns        (N,) int64, strictly increasing, reference clock [ns]
-    xyz         (N, 3) TCP position in base [m]
-    cov         (N, 3, 3) position covariance [m^2], or None
-    q           (N, 6) joint angles [rad], or None
-    diagnostics name -> (N,) float, NaN at rows without a value (e.g. ``nis_optical``)
-    info        JSON-serialisable summary (outliers gated per sensor, events, back-end, ...)
-    quat        (N, 4) TCP orientation in base, unit quaternion scalar first (qw, qx, qy, qz),
-                or None (columns ``qw, qx, qy, qz``; fusionctl.core.orientation builds it)
-    """
-
-    t_ns: np.ndarray
-    xyz: np.ndarray
-    cov: np.ndarray | None = None
-    q: np.ndarray | None = None
-    diagnostics: dict[str, np.ndarray] = field(default_factory=dict)
-    info: dict[str, Any] = field(default_factory=dict)
-    quat: np.ndarray | None = None
-
-    def validate(self, plugin: str, *, workspace_m: float | None = None, start_ns: int | None = None) -> None:
-        """Check shapes, finiteness, time order and that every position lies within
-        ``workspace_m`` of the base (default ``DEFAULT_WORKSPACE_M``; the run stage passes
-        ``RobotContext.workspace_m``); normalise dtypes in place.
-
-        Raises EstimatorError naming ``plugin`` and the first offending row's time; a position
-        out of the workspace is named by its time in seconds since ``start_ns`` (the run's
-        start; default the estimate's first sample).
-        """
-        def fail(msg: str, row: int | None = None) -> None:
-            t = None
-            if row is not None and self.t_ns.ndim == 1 and 0 <= row < self.t_ns.shape[0]:
-                t = float(self.t_ns[row] - self.t_ns[0]) * 1e-9     # seconds since the estimate's start
-            raise EstimatorError(f"returned a malformed estimate: {msg}", plugin=plugin, time_s=t)
-
-        t = np.asarray(self.t_ns)
-        if t.ndim != 1 or t.shape[0] == 0:
-            fail(f"t_ns must be a non-empty 1-D array, got shape {t.shape}")
-        if not np.issubdtype(t.dtype, np.integer):
-            fail(f"t_ns must be integer nanoseconds, got dtype {t.dtype}")
-        self.t_ns = t.astype(np.int64, copy=False)
-        n = self.t_ns.shape[0]
-        step = np.diff(self.t_ns)
-        if (step <= 0).any():
-            k = int(np.argmax(step <= 0)) + 1
-            fail(f"t_ns is not strictly increasing at row {k}", k)
-        self.xyz = self._float(self.xyz, (n, 3), "xyz", fail)
-        limit = DEFAULT_WORKSPACE_M if workspace_m is None else float(workspace_m)
-        radius = np.hypot(np.hypot(self.xyz[:, 0], self.xyz[:, 1]), self.xyz[:, 2])   # no overflow
-        far = ~(radius <= limit)
-        if far.any():
-            k = int(np.argmax(far))
-            since = (int(self.t_ns[k]) - int(self.t_ns[0] if start_ns is None else start_ns)) * 1e-9
-            raise EstimatorError(
-                f"returned a position {radius[k]:.3g} m from the robot's base at {since:.3f} s after the "
-                f"run's start (row {k}), outside the plausible workspace of {limit:.2f} m "
-                f"({WORKSPACE_REACHES:g} robot reaches); the estimate is not scored", plugin=plugin)
-        if self.cov is not None:
-            self.cov = self._float(self.cov, (n, 3, 3), "cov", fail)
-            asym = np.abs(self.cov - np.swapaxes(self.cov, 1, 2)).max(axis=(1, 2))
-            scale = np.abs(self.cov).max(axis=(1, 2)) + 1e-30
-            if (asym > 1e-9 * scale).any():
-                k = int(np.argmax(asym > 1e-9 * scale))
-                fail(f"cov is not symmetric at row {k}", k)
-            diag = np.diagonal(self.cov, axis1=1, axis2=2)
-            if (diag < 0).any():
-                k = int(np.argmax((diag < 0).any(axis=1)))
-                fail(f"cov has a negative variance at row {k}", k)
-        if self.q is not None:
-            self.q = self._float(self.q, (n, N_JOINTS), "q", fail)
-        if self.quat is not None:
-            self.quat = self._float(self.quat, (n, 4), "quat", fail)
-            norm_error = np.abs(np.linalg.norm(self.quat, axis=1) - 1.0)
-            if (norm_error > 1e-6).any():
-                k = int(np.argmax(norm_error > 1e-6))
-                fail(f"quat is not a unit quaternion at row {k}", k)
-        if not isinstance(self.diagnostics, dict):
-            fail("diagnostics must be a dict of name -> (N,) array")
-        for name, values in list(self.diagnostics.items()):
-            if not isinstance(name, str) or not _DIAG_NAME.match(name) or name in RESERVED_COLUMNS:
-                fail(f"diagnostic name {name!r} must be lower_snake_case and not one of {', '.join(RESERVED_COLUMNS)}")
-            arr = np.asarray(values, dtype=float) if np.asarray(values).dtype != object else None
-            if arr is None or arr.shape != (n,):
-                fail(f"diagnostic '{name}' must have shape ({n},), got {np.shape(values)}")
-            if np.isinf(arr).any():
-                k = int(np.argmax(np.isinf(arr)))
-                fail(f"diagnostic '{name}' is infinite at row {k}", k)
-            self.diagnostics[name] = arr
-        if not isinstance(self.info, dict):
-            fail("info must be a dict")
-        try:
-            self.info = json.loads(json.dumps(self.info, default=_json_default, allow_nan=False))
-        except (TypeError, ValueError) as exc:
-            fail(f"info is not JSON-serialisable ({exc})")
-
-    @staticmethod
-    def _float(value: Any, shape: tuple[int, ...], name: str, fail) -> np.ndarray:
-        try:
-            arr = np.asarray(value, dtype=float)
-        except (TypeError, ValueError):
-            fail(f"{name} is not numeric")
-        if arr.shape != shape:
-            fail(f"{name} must have shape {shape}, got {arr.shape}")
-        bad = ~np.isfinite(arr)
-        if bad.any():
-            k = int(np.argmax(bad.reshape(shape[0], -1).any(axis=1)))
-            fail(f"{name} is not finite (NaN or inf) at row {k}", k)
-        return arr
-
-    def to_frame(self) -> pl.DataFrame:
-        """The table of ``estimates/<name>.parquet`` (diagnostics: NaN -> null). Call validate first."""
-        cols: dict[str, Any] = {"t_ns": pl.Series("t_ns", self.t_ns, dtype=pl.Int64)}
-        for j, axis in enumerate("xyz"):
-            cols[axis] = self.xyz[:, j]
-        if self.cov is not None:
-            for name, i, j in _COV_INDEX:
-                cols[name] = self.cov[:, i, j]
-        if self.q is not None:
-            for j in range(N_JOINTS):
-                cols[f"q_{j}"] = self.q[:, j]
-        if self.quat is not None:
-            for j, name in enumerate(QUATERNION_COLUMNS):
-                cols[name] = self.quat[:, j]
-        for name in sorted(self.diagnostics):
-            cols[name] = pl.Series(name, self.diagnostics[name], dtype=pl.Float64, nan_to_null=True)
-        return pl.DataFrame(cols)
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON-serialisable")
-
-
-# --- the base class plugins subclass --------------------------------------------------------
+# --- the deprecated API-1 base class ----------------------------------------------------------
 
 class Estimator:
-    """Base class of estimator plugins (a class with the same attributes works too).
+    """Deprecated base class of API-1 estimator plugins: subclass :class:`fusionctl.plugin.Estimator`.
 
     Subclasses set ``name`` (the entry-point name), ``version``, ``requires`` (aligned
     streams read; the stage checks they exist before calling ``run``) and ``Config`` (a
@@ -376,8 +77,16 @@ def check_estimator_class(cls: Any, name: str) -> None:
     for f in dataclasses.fields(cfg):
         if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             bad(f"config field '{f.name}' has no default")
-    if not callable(getattr(cls, "run", None)) or getattr(cls, "run") is Estimator.run:
-        bad("does not implement run(aligned, robot, config)")
+    version = api_version(cls)
+    if version not in (API_VERSION, LEGACY_API_VERSION):
+        bad(f"is written for plugin API {getattr(cls, 'api_version', None)!r}; this fusionctl provides "
+            f"API {API_VERSION} (declare api_version = {API_VERSION} and implement run(self, ctx))")
+    run = getattr(cls, "run", None)
+    if not callable(run) or run is Estimator.run or getattr(run, "not_implemented", False):
+        bad("does not implement run(ctx)" if version == API_VERSION else "does not implement run(aligned, robot, config)")
+    if version == API_VERSION and _positional_arity(run) != 2:
+        bad(f"declares api_version = {API_VERSION}, so run must take one argument besides self: "
+            "run(self, ctx: RunContext)")
     try:
         field_info(cfg)
     except Exception as exc:  # unresolvable annotations etc.
@@ -503,7 +212,7 @@ class Registry:
 
 
 def _installed_entry_points() -> Iterable[Any]:
-    return metadata.entry_points(group=GROUP)
+    return entry_point_registry.entry_points(GROUP)
 
 
 def registry(*, entry_points: Iterable[Any] | None = None) -> Registry:
@@ -516,10 +225,52 @@ def registry(*, entry_points: Iterable[Any] | None = None) -> Registry:
     return reg
 
 
+# --- calling a plugin -----------------------------------------------------------------------
+
+def api_version(cls: Any) -> Any:
+    """The plugin API ``cls`` is written for: its ``api_version``, or 1 when it has none."""
+    return getattr(cls, "api_version", LEGACY_API_VERSION)
+
+
+def _positional_arity(func: Callable) -> int | None:
+    """How many positional parameters ``func`` takes (self included); None for ``*args`` or unknown."""
+    try:
+        params = inspect.signature(func).parameters.values()
+    except (TypeError, ValueError):
+        return None
+    if any(p.kind is p.VAR_POSITIONAL for p in params):
+        return None
+    return sum(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) for p in params)
+
+
+_warned_legacy: set[type] = set()
+
+
+def legacy_warning(cls: type, name: str) -> str:
+    """The deprecation notice of an API-1 plugin: what it is and what to change."""
+    return (f"warning: estimator '{name}' ({cls.__module__}.{cls.__qualname__}) uses the deprecated plugin "
+            f"API 1, run(self, aligned, robot, config); subclass fusionctl.plugin.Estimator and implement "
+            f"run(self, ctx) reading ctx.aligned, ctx.robot and ctx.config (docs/plugins.md)")
+
+
+def call_estimator(cls: type, ctx: RunContext) -> Any:
+    """``cls().run`` on ``ctx`` as the plugin's API version wants it: ``run(ctx)`` (API 2) or
+    ``run(ctx.aligned, ctx.robot, ctx.config)`` (API 1, deprecated: one warning on stderr per
+    class and process). Returns what ``run`` returns, unchecked (see ``Estimate.validate``)."""
+    if api_version(cls) == API_VERSION:
+        return cls().run(ctx)
+    if cls not in _warned_legacy:
+        _warned_legacy.add(cls)
+        print(legacy_warning(cls, ctx.plugin or getattr(cls, "name", "?")), file=sys.stderr, flush=True)
+    return cls().run(ctx.aligned, ctx.robot, ctx.config)
+
+
 def config_to_dict(config: Any) -> dict[str, Any]:
     """A config dataclass as a JSON-ready dict (tuples as lists)."""
     return json.loads(json.dumps(dataclasses.asdict(config), default=_json_default))
 
 
-__all__ = ["GROUP", "AlignedRun", "RobotContext", "Estimate", "Estimator", "PluginInfo", "Registry",
-           "registry", "param", "check_estimator_class", "config_to_dict"]
+__all__ = ["GROUP", "API_VERSION", "LEGACY_API_VERSION", "AlignedRun", "RobotContext", "RunContext", "Estimate",
+           "Estimator", "PluginInfo", "Registry", "registry", "param", "check_estimator_class", "api_version",
+           "call_estimator", "legacy_warning", "config_to_dict", "workspace_radius_m", "WORKSPACE_REACHES",
+           "DEFAULT_WORKSPACE_M", "QUATERNION_COLUMNS", "RESERVED_COLUMNS"]

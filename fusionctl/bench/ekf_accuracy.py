@@ -31,8 +31,8 @@ AXES = ("x", "y", "z")
 
 
 def _true_context(run: Path):
-    from fusionctl.estimators import RobotContext
     from fusionctl.io.parquet import read_table
+    from fusionctl.plugin import RobotContext
     from fusionctl.robots import load_robot, load_tool
     from fusionctl.rundir import RunDir
     from fusionctl.sim.truth import true_robot
@@ -57,7 +57,7 @@ def _rmse(est, tt: np.ndarray, tcp: np.ndarray) -> np.ndarray:
 def run(quick: bool = False) -> dict:
     """Simulate, ingest, calibrate and score; returns per-path RMSE tables (um) and the verdicts."""
     from fusionctl.config import build_config, load_toml
-    from fusionctl.estimators import registry
+    from fusionctl.estimators import RunContext, call_estimator, registry
     from fusionctl.pipeline import pipelines_dir
     from fusionctl.sim import parse_simulate, simulate_campaign
     from fusionctl.stages.calibrate import calibrate_runs
@@ -96,7 +96,8 @@ def run(quick: bool = False) -> dict:
             tt, tcp = _truth(r)
             for label, (name, kind, values) in jobs.items():
                 cls = reg.load(name)
-                est = cls().run(aligned, ctx[kind], build_config(cls.Config, values))
+                est = call_estimator(cls, RunContext(aligned=aligned, robot=ctx[kind], plugin=name,
+                                                     config=build_config(cls.Config, values)))
                 est.validate(name)
                 table.setdefault(path, {}).setdefault(label, []).append(_rmse(est, tt, tcp))
     out: dict = {"runs": len(runs), "seconds": round(time.perf_counter() - started, 1)}

@@ -23,7 +23,9 @@ import polars as pl
 
 from fusionctl.config import config_hash, key_line
 from fusionctl.errors import ConfigError, DataError, EstimatorError, FusionError, nearest
-from fusionctl.estimators import AlignedRun, Estimate, Registry, RobotContext, config_to_dict, registry as _registry
+from fusionctl.estimators import (
+    AlignedRun, Estimate, Registry, RobotContext, RunContext, call_estimator, config_to_dict, registry as _registry,
+)
 from fusionctl.io.outputs import check_output
 from fusionctl.io.parquet import read_table, write_table
 from fusionctl.robots import load_calibration, load_robot, load_tool
@@ -278,8 +280,10 @@ def _raise_in(thread, exc_type: type) -> None:
 
 def _call(cls: type, name: str, aligned: AlignedRun, ctx: RobotContext, cfg: Any,
           timeout_s: float | None = DEFAULT_TIMEOUT_S) -> Estimate:
+    start_ns = _start_ns(aligned)
+    run_ctx = RunContext(aligned=aligned, robot=ctx, config=cfg, plugin=name, start_ns=start_ns)
     try:
-        estimate = _run_with_timeout(lambda: cls().run(aligned, ctx, cfg), timeout_s, name, aligned.name)
+        estimate = _run_with_timeout(lambda: call_estimator(cls, run_ctx), timeout_s, name, aligned.name)
     except EstimatorTimeout:
         raise
     except FusionError as exc:
@@ -292,7 +296,7 @@ def _call(cls: type, name: str, aligned: AlignedRun, ctx: RobotContext, cfg: Any
                              plugin=name) from exc
     if not isinstance(estimate, Estimate):
         raise EstimatorError(f"run() returned {type(estimate).__name__}, expected an Estimate", plugin=name)
-    estimate.validate(name, workspace_m=ctx.workspace_m, start_ns=_start_ns(aligned))
+    estimate.validate(name, workspace_m=ctx.workspace_m, start_ns=start_ns)
     return estimate
 
 

@@ -8,13 +8,10 @@ from typing import Literal
 
 import numpy as np
 
-from fusionctl.core.filters.complementary import (
-    cartesian_complementary, replace_measured_components, white_noise_std,
+from fusionctl.plugin import (
+    GRAVITY, ConfigError, Estimate, Estimator, EstimatorError, RobotKinematics, RunContext,
+    cartesian_complementary, param, quaternions_from_matrices, replace_measured_components, white_noise_std,
 )
-from fusionctl.core.kinematics import GRAVITY, RobotKinematics
-from fusionctl.core.orientation import quaternions_from_matrices
-from fusionctl.errors import ConfigError, EstimatorError
-from fusionctl.estimators import AlignedRun, Estimate, Estimator, RobotContext, param
 from fusionctl_estimators.fk import link_angles
 
 Q_COLUMNS = tuple(f"actual_q_{i}" for i in range(6))
@@ -41,7 +38,42 @@ def _interp_valid(t_s: np.ndarray, t_src: np.ndarray, values: np.ndarray,
     return out, on_sample | (both & (gap <= max_gap_s))
 
 
-class ComplementaryEstimator(Estimator):
+@dataclass(frozen=True)
+class ComplementaryConfig:
+    crossover_hz_optical: float = param(
+        1.0, unit="Hz", doc="position crossover: FK below, integrated fused velocity above")
+    crossover_hz_imu: float = param(
+        10.0, unit="Hz", doc="velocity crossover: optical/encoder velocity below, integrated IMU above")
+    damping: float = param(1.0, doc="damping ratio of both second-order filter pairs")
+    use_optical: bool = param(True, doc="use the optical velocity along the sensor axes")
+    use_imu: bool = param(True, doc="use the IMU acceleration")
+    optical_weight: float | None = param(
+        None, doc="share of the optical reading in the velocity along its axis (1: replaces the "
+                  "encoder velocity, 0: ignored); unset = σ_enc²/(σ_enc² + σ_opt²) with both white-noise "
+                  "levels estimated from the run")
+    optical_min_speed_m_s: float = param(
+        0.0, unit="m/s", doc="ignore an optical reading while the encoder speed along its axis is below this")
+    optical_max_transverse_m_s: float = param(
+        0.02, unit="m/s", doc="ignore an optical reading while the encoder speed across its axis exceeds "
+                              "this (transverse motion makes 1D speckle sensors under-count)")
+    imu_delay_s: float = param(
+        0.0, unit="s", doc="how much older than its aligned time stamp an IMU sample is (0: trust the "
+                           "alignment, which fits the IMU's timing to the robot motion)")
+    estimate_imu_bias: bool = param(
+        True, doc="subtract the mean IMU-minus-encoder acceleration (accelerometer bias and gravity "
+                  "leak of a misaligned IMU) before filtering")
+    max_gap_s: float = param(
+        0.025, unit="s", doc="an optical or IMU gap longer than this is bridged by the encoders (between "
+                             "one and two missing samples of the 100 Hz IMU)")
+    compensate_deflection: bool | None = param(
+        None, doc="joint deflection correction of FK, as the fk estimator")
+    deflection_model: Literal["static", "dynamic"] = param(
+        "dynamic", doc="as the fk estimator: the full rigid-body load, or gravity only")
+    rate_lowpass_hz: float = param(
+        25.0, unit="Hz", doc="as the fk estimator: low-pass of the rates of the dynamic model")
+
+
+class ComplementaryEstimator(Estimator[ComplementaryConfig]):
     """Complementary filter: FK at low frequency, optical velocity and IMU acceleration above.
 
     Per base axis: V̂ = L_v V + H_v A/s, P̂ = L_p P + H_p V̂/s with second-order low/high-pass
@@ -58,42 +90,10 @@ class ComplementaryEstimator(Estimator):
     name = "complementary"
     version = "1.1"
     requires = ("robot",)
+    Config = ComplementaryConfig
 
-    @dataclass(frozen=True)
-    class Config:
-        crossover_hz_optical: float = param(
-            1.0, unit="Hz", doc="position crossover: FK below, integrated fused velocity above")
-        crossover_hz_imu: float = param(
-            10.0, unit="Hz", doc="velocity crossover: optical/encoder velocity below, integrated IMU above")
-        damping: float = param(1.0, doc="damping ratio of both second-order filter pairs")
-        use_optical: bool = param(True, doc="use the optical velocity along the sensor axes")
-        use_imu: bool = param(True, doc="use the IMU acceleration")
-        optical_weight: float | None = param(
-            None, doc="share of the optical reading in the velocity along its axis (1: replaces the "
-                      "encoder velocity, 0: ignored); unset = σ_enc²/(σ_enc² + σ_opt²) with both white-noise "
-                      "levels estimated from the run")
-        optical_min_speed_m_s: float = param(
-            0.0, unit="m/s", doc="ignore an optical reading while the encoder speed along its axis is below this")
-        optical_max_transverse_m_s: float = param(
-            0.02, unit="m/s", doc="ignore an optical reading while the encoder speed across its axis exceeds "
-                                  "this (transverse motion makes 1D speckle sensors under-count)")
-        imu_delay_s: float = param(
-            0.0, unit="s", doc="how much older than its aligned time stamp an IMU sample is (0: trust the "
-                               "alignment, which fits the IMU's timing to the robot motion)")
-        estimate_imu_bias: bool = param(
-            True, doc="subtract the mean IMU-minus-encoder acceleration (accelerometer bias and gravity "
-                      "leak of a misaligned IMU) before filtering")
-        max_gap_s: float = param(
-            0.025, unit="s", doc="an optical or IMU gap longer than this is bridged by the encoders (between "
-                                 "one and two missing samples of the 100 Hz IMU)")
-        compensate_deflection: bool | None = param(
-            None, doc="joint deflection correction of FK, as the fk estimator")
-        deflection_model: Literal["static", "dynamic"] = param(
-            "dynamic", doc="as the fk estimator: the full rigid-body load, or gravity only")
-        rate_lowpass_hz: float = param(
-            25.0, unit="Hz", doc="as the fk estimator: low-pass of the rates of the dynamic model")
-
-    def run(self, aligned: AlignedRun, robot: RobotContext, config: Config) -> Estimate:
+    def run(self, ctx: RunContext[ComplementaryConfig]) -> Estimate:
+        aligned, robot, config = ctx.aligned, ctx.robot, ctx.config
         for key in ("crossover_hz_optical", "crossover_hz_imu", "damping"):
             if getattr(config, key) <= 0:
                 raise ConfigError(f"must be positive, got {getattr(config, key)}", key=key)

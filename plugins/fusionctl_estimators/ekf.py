@@ -22,11 +22,10 @@ from typing import Literal
 
 import numpy as np
 
-from fusionctl.core.orientation import quaternions_from_matrices
-from fusionctl.core.filters.ekf import EKFSettings, FilterDivergence, Measurements, run_ekf, tcp_from_result
-from fusionctl.core.robot import N_JOINTS
-from fusionctl.errors import ConfigError, EstimatorError
-from fusionctl.estimators import AlignedRun, Estimate, Estimator, RobotContext, param
+from fusionctl.plugin import (
+    N_JOINTS, AlignedRun, ConfigError, EKFSettings, Estimate, Estimator, EstimatorError, FilterDivergence,
+    Measurements, RobotContext, RunContext, param, quaternions_from_matrices, run_ekf, tcp_from_result,
+)
 
 Q_COLUMNS = tuple(f"actual_q_{i}" for i in range(N_JOINTS))
 QD_COLUMNS = tuple(f"actual_qd_{i}" for i in range(N_JOINTS))
@@ -221,7 +220,7 @@ def measurements_from_run(aligned: AlignedRun, robot: RobotContext, cfg: EKFConf
     return Measurements(t_robot_ns=t_r, q_encoder=q, qd_encoder=qd, tau=tau, **kw)
 
 
-class EKFEstimator(Estimator):
+class EKFEstimator(Estimator[EKFConfig]):
     """The paper's joint-space EKF (Walderich et al. 2024, eqs. 5-10): encoders, optical velocity and IMU specific force fused at each sensor's own timestamp."""
 
     name = "ekf"
@@ -229,7 +228,8 @@ class EKFEstimator(Estimator):
     requires = ("robot",)
     Config = EKFConfig
 
-    def run(self, aligned: AlignedRun, robot: RobotContext, config: EKFConfig) -> Estimate:
+    def run(self, ctx: RunContext[EKFConfig]) -> Estimate:
+        aligned, robot, config = ctx.aligned, ctx.robot, ctx.config
         settings = settings_from_config(config, robot)
         meas = measurements_from_run(aligned, robot, config, self.name)
         kin = robot.kinematics

@@ -6,10 +6,9 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from fusionctl.core import elastic
-from fusionctl.core.orientation import quaternions_from_matrices
-from fusionctl.errors import ConfigError
-from fusionctl.estimators import AlignedRun, Estimate, Estimator, RobotContext, param
+from fusionctl.plugin import (
+    AlignedRun, ConfigError, Estimate, Estimator, RobotContext, RunContext, elastic, param, quaternions_from_matrices,
+)
 
 Q_COLUMNS = tuple(f"actual_q_{i}" for i in range(6))
 QD_COLUMNS = tuple(f"actual_qd_{i}" for i in range(6))
@@ -35,7 +34,20 @@ def link_angles(aligned: AlignedRun, robot: RobotContext, compensate: bool | Non
     return t_ns, q_link, True
 
 
-class FKEstimator(Estimator):
+@dataclass(frozen=True)
+class FKConfig:
+    compensate_deflection: bool | None = param(
+        None, doc="subtract the joint deflection C tau before FK; unset = on when the calibration "
+                  "carries joint_compliance")
+    deflection_model: Literal["static", "dynamic"] = param(
+        "dynamic", doc="tau = M(q) qdd + C(q, qd) qd + g(q) of the moving arm (dynamic) or the gravity "
+                       "torque g(q) alone (static; equal at rest)")
+    rate_lowpass_hz: float = param(
+        25.0, unit="Hz", doc="zero-phase low-pass of the encoder rates used by the dynamic model (a tenth "
+                             "of the 500 Hz robot stream's Nyquist frequency)")
+
+
+class FKEstimator(Estimator[FKConfig]):
     """TCP = FK(actual_q) with the robot model (and calibration) of the run.
 
     With ``compensate_deflection`` the encoder angles are first corrected for the elastic
@@ -46,20 +58,10 @@ class FKEstimator(Estimator):
     name = "fk"
     version = "1.2"
     requires = ("robot",)
+    Config = FKConfig
 
-    @dataclass(frozen=True)
-    class Config:
-        compensate_deflection: bool | None = param(
-            None, doc="subtract the joint deflection C tau before FK; unset = on when the calibration "
-                      "carries joint_compliance")
-        deflection_model: Literal["static", "dynamic"] = param(
-            "dynamic", doc="tau = M(q) qdd + C(q, qd) qd + g(q) of the moving arm (dynamic) or the gravity "
-                           "torque g(q) alone (static; equal at rest)")
-        rate_lowpass_hz: float = param(
-            25.0, unit="Hz", doc="zero-phase low-pass of the encoder rates used by the dynamic model (a tenth "
-                                 "of the 500 Hz robot stream's Nyquist frequency)")
-
-    def run(self, aligned: AlignedRun, robot: RobotContext, config: Config) -> Estimate:
+    def run(self, ctx: RunContext[FKConfig]) -> Estimate:
+        aligned, robot, config = ctx.aligned, ctx.robot, ctx.config
         if config.rate_lowpass_hz <= 0:
             raise ConfigError(f"must be positive, got {config.rate_lowpass_hz}", key="rate_lowpass_hz")
         q_enc = aligned.columns("robot", Q_COLUMNS)

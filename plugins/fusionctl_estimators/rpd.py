@@ -4,16 +4,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from fusionctl.core.orientation import quaternions_from_rotvecs
-from fusionctl.errors import EstimatorError
-from fusionctl.estimators import AlignedRun, Estimate, Estimator, RobotContext
+from fusionctl.plugin import Estimate, Estimator, EstimatorError, RunContext, quaternions_from_rotvecs
 
 TCP_COLUMNS = ("actual_TCP_pose_0", "actual_TCP_pose_1", "actual_TCP_pose_2")
 ROTVEC_COLUMNS = ("actual_TCP_pose_3", "actual_TCP_pose_4", "actual_TCP_pose_5")
 Q_COLUMNS = tuple(f"actual_q_{i}" for i in range(6))
 
 
-class RPDEstimator(Estimator):
+@dataclass(frozen=True)
+class RPDConfig:
+    """No options."""
+
+
+class RPDEstimator(Estimator[RPDConfig]):
     """The controller's reported TCP (RTDE actual_TCP_pose x, y, z in base) at every robot sample.
 
     The orientation is actual_TCP_pose's rotation vector (rx, ry, rz) as a quaternion,
@@ -27,12 +30,10 @@ class RPDEstimator(Estimator):
     name = "rpd"
     version = "1.0"
     requires = ("robot",)
+    Config = RPDConfig
 
-    @dataclass(frozen=True)
-    class Config:
-        """No options."""
-
-    def run(self, aligned: AlignedRun, robot: RobotContext, config: Config) -> Estimate:
+    def run(self, ctx: RunContext[RPDConfig]) -> Estimate:
+        aligned = ctx.aligned
         df = aligned.stream("robot")
         if not any(c in df.columns for c in TCP_COLUMNS):
             raise EstimatorError("the robot stream has no controller TCP (actual_TCP_pose_0..2): a ROS bag's "

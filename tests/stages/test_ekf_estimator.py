@@ -187,7 +187,7 @@ def simulated(tmp_path_factory):
 
 def true_robot(run):
     """The simulator's true robot: DH deltas, compliance 1/stiffness and the mounted tool."""
-    from fusionctl.estimators import RobotContext
+    from fusionctl.plugin import RobotContext
     from fusionctl.sim.truth import true_robot as from_truth
 
     cal, tool = from_truth(read_table(RunDir(run).truth)[1]["truth"], load_tool("sensing-unit"))
@@ -196,7 +196,7 @@ def true_robot(run):
 
 def test_on_a_simulated_run_fk_error_masks_the_nominal_ekf_and_the_elastic_ekf_beats_rpd(simulated):
     from fusionctl.config import build_config
-    from fusionctl.estimators import registry
+    from fusionctl.estimators import RunContext, call_estimator, registry
     from fusionctl.stages.run import load_aligned
 
     run = simulated
@@ -221,7 +221,8 @@ def test_on_a_simulated_run_fk_error_masks_the_nominal_ekf_and_the_elastic_ekf_b
     # the true robot model (DH, compliance, tool): the elastic EKF with RTS is at least twice
     # as accurate as RPD on every axis
     cls = registry().load("ekf-elastic")
-    est = cls().run(load_aligned(run), true_robot(run), build_config(cls.Config, {"smoother": "rts"}))
+    est = call_estimator(cls, RunContext(aligned=load_aligned(run), robot=true_robot(run), plugin="ekf-elastic",
+                                         config=build_config(cls.Config, {"smoother": "rts"})))
     est.validate("ekf-elastic")
     e_el = err(est.t_ns, est.xyz)
     assert np.all(e_el < 0.5 * e["rpd"]), (e_el, e["rpd"])
