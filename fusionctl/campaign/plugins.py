@@ -1,6 +1,8 @@
 """Estimator plugin look-ups the campaign needs before running anything (cheap, no stage imports).
 
-Names come from the ``fusionctl.estimators`` entry-point group; a plugin's identity
+Names come from the ``fusionctl.estimators`` entry-point group, read through
+:func:`fusionctl.registry.entry_points` (a name two distributions register is reported
+by the run stage's registry, not here: here the last one wins); a plugin's identity
 for caching is its entry point, distribution version and module source, so upgrading
 or editing a plugin recomputes its estimates.
 """
@@ -10,15 +12,16 @@ from __future__ import annotations
 import functools
 import hashlib
 import importlib.util
-from importlib.metadata import EntryPoint, entry_points
+from importlib.metadata import EntryPoint
 from pathlib import Path
 
-GROUP = "fusionctl.estimators"
+from fusionctl import registry
+
+GROUP = registry.ESTIMATORS
 
 
-@functools.cache
 def _entry_points() -> dict[str, EntryPoint]:
-    return {ep.name: ep for ep in entry_points(group=GROUP)}
+    return {ep.name: ep for ep in registry.entry_points(GROUP)}
 
 
 def plugin_names() -> list[str]:

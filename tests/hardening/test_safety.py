@@ -22,6 +22,7 @@ from tests.support.golden import SCORED_RUN
 from click.testing import CliRunner
 
 import fusionctl.estimators as est
+from fusionctl import registry as fusionctl_registry
 from fusionctl.cli import cli
 from fusionctl.errors import DataError
 
@@ -127,11 +128,11 @@ def plugins(plugin_dir):
     with pytest.MonkeyPatch.context() as mp:
         mp.syspath_prepend(str(plugin_dir))
         mp.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(plugin_dir), os.environ.get("PYTHONPATH")])))
-        cplugins._entry_points.cache_clear()
+        fusionctl_registry.refresh()
         cplugins.plugin_identity.cache_clear()
         assert {"noted", "boom", "exits", "crash"} <= set(est.registry().names())
         yield
-    cplugins._entry_points.cache_clear()
+    fusionctl_registry.refresh()
     cplugins.plugin_identity.cache_clear()
     sys.modules.pop("fusionctl_safety_plugins", None)
 

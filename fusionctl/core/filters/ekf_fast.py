@@ -13,13 +13,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from fusionctl.core.filters.ekf import (
-    EKFSettings,
-    FilterDivergence,
-    Problem,
-    Trace,
-    _diverged,
-)
 from fusionctl.core.filters.ekf_compiled import (
     BAD_P,
     BAD_S,
@@ -31,6 +24,13 @@ from fusionctl.core.filters.ekf_compiled import (
     arithmetic_floor,
 )
 from fusionctl.core.filters.ekf_models import Chain
+from fusionctl.core.filters.ekf_problem import (
+    EKFSettings,
+    FilterDivergence,
+    Problem,
+    Trace,
+    divergence_at,
+)
 from fusionctl.core.kinematics import RobotKinematics
 
 _WHAT = {BAD_S: "innovation covariance not positive definite", NOT_FINITE: "state or covariance not finite",
@@ -62,10 +62,10 @@ def run_fast(pb: Problem, kin: RobotKinematics, s: EKFSettings, keep_all: bool) 
         trace.x_post, trace.P_post, trace.x_prior, trace.P_prior, trace.x_robot, trace.P_robot,
         trace.nis, trace.accepted)
     if status == LOST:
-        raise _diverged(pb, e, f"the encoder innovations left the chi-square gate {pb.max_rejections} "
+        raise divergence_at(pb, e, f"the encoder innovations left the chi-square gate {pb.max_rejections} "
                                "times more often than not")
     if status != OK:
-        raise _diverged(pb, e, _WHAT[status])
+        raise divergence_at(pb, e, _WHAT[status])
     if not keep_all:
         trace.P_post = trace.x_prior = trace.P_prior = None
     return trace

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from fusionctl.core.filters.ekf import Measurements
+from fusionctl.core.filters.ekf_problem import Measurements
 from fusionctl.core.filters.ekf_models import (
     TABLE2_SIGMA_ENCODER_RAD, TABLE2_SIGMA_IMU_M_S2, TABLE2_SIGMA_OPTICAL_M_S,
 )
