@@ -307,3 +307,104 @@ def test_installed_registry_has_the_builtins():
         info = reg.info(name)
         assert info.ok, info.error
         assert info.package == "fusionctl"
+
+
+# --- plugin API 2: fusionctl.plugin, RunContext, the API-1 compatibility path ----------------------
+
+def _context(config, *, plugin="good2", sink=None, start_ns=10**9):
+    from fusionctl.plugin import RunContext
+
+    robot_df = pl.DataFrame({"t_ns": np.arange(5, dtype=np.int64) * 2_000_000 + 10**9})
+    extra = {} if sink is None else {"warning_sink": sink}
+    return RunContext(aligned=_aligned(robot=robot_df), robot=None, config=config, plugin=plugin,
+                      start_ns=start_ns, **extra)
+
+
+def test_an_api_2_plugin_gets_one_run_context_and_can_warn():
+    from fusionctl.estimators import call_estimator
+    from fusionctl.plugin import API_VERSION, Estimator as Estimator2, RunContext
+
+    @dataclass(frozen=True)
+    class GainConfig:
+        gain: float = param(0.5, unit="1/s", doc="a gain")
+
+    class Good2(Estimator2[GainConfig]):
+        name = "good2"
+        version = "1"
+        requires = ("robot",)
+        Config = GainConfig
+
+        def run(self, ctx: RunContext[GainConfig]) -> Estimate:
+            ctx.warn(f"gain {ctx.config.gain} on {ctx.run_name}, {ctx.seconds(ctx.start_ns + 2 * 10**9)} s")
+            return _estimate()
+
+    assert API_VERSION == 2 and Good2.api_version == 2
+    check_estimator_class(Good2, "good2")
+    said = []
+    est = call_estimator(Good2, _context(GainConfig(gain=2.0), sink=said.append))
+    assert isinstance(est, Estimate)
+    assert said == ["warning: r1: estimator 'good2': gain 2.0 on r1, 2.0 s"]
+
+
+def test_warn_reaches_stderr_by_default(capsys):
+    _context(None).warn("the optical stream is short")
+    assert capsys.readouterr().err == "warning: r1: estimator 'good2': the optical stream is short\n"
+
+
+def test_an_api_1_plugin_still_runs_with_one_deprecation_warning_naming_it(capsys):
+    from fusionctl.estimators import call_estimator
+
+    class Old(Good):        # run(self, aligned, robot, config), no api_version
+        pass
+
+    seen = []
+
+    def run(self, aligned, robot, config):
+        seen.append((aligned.name, robot, config.gain))
+        return _estimate()
+
+    Old.run = run
+    for _ in range(2):
+        assert isinstance(call_estimator(Old, _context(Old.Config(gain=0.25), plugin="good")), Estimate)
+    assert seen == [("r1", None, 0.25)] * 2
+    err = capsys.readouterr().err
+    assert err.count("deprecated plugin API 1") == 1, err         # once per class and process
+    assert "estimator 'good'" in err and f"{Old.__module__}.{Old.__qualname__}" in err
+    assert "subclass fusionctl.plugin.Estimator and implement run(self, ctx)" in err
+
+
+def test_the_api_version_and_run_signature_are_checked():
+    from fusionctl.plugin import Estimator as Estimator2
+
+    class Future(Good):
+        api_version = 3
+    with pytest.raises(EstimatorError, match="written for plugin API 3; this fusionctl provides API 2"):
+        check_estimator_class(Future, "good")
+
+    class OldSignature(Estimator2):
+        name = "good"
+        version = "1"
+
+        def run(self, aligned, robot, config):
+            return _estimate()
+    with pytest.raises(EstimatorError, match=r"run must take one argument besides self: run\(self, ctx"):
+        check_estimator_class(OldSignature, "good")
+
+    class NoRun2(Estimator2):
+        name = "good"
+        version = "1"
+    with pytest.raises(EstimatorError, match=r"does not implement run\(ctx\)"):
+        check_estimator_class(NoRun2, "good")
+
+
+def test_the_plugin_surface_re_exports_the_maths_lazily():
+    import fusionctl.plugin as plugin
+    from fusionctl.core import elastic
+    from fusionctl.core.filters import ekf
+
+    assert plugin.run_ekf is ekf.run_ekf and plugin.elastic is elastic
+    for name in plugin.__all__:
+        assert getattr(plugin, name) is not None, name
+    assert set(plugin.__all__) <= set(dir(plugin))
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        plugin.nope

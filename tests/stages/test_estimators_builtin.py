@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 from pathlib import Path
 
 import numpy as np
@@ -304,3 +305,45 @@ def test_complementary_weighs_a_noisy_optical_sensor_by_its_variance(tmp_path):
     df1, _ = read_table(run_estimator(root, "complementary", {**big, "optical_weight": 1.0}, label="one"))
     err_one = np.sqrt(np.mean((df1.select("x", "y", "z").to_numpy() - truth.tcp) ** 2))
     assert err_auto < 0.5 * err_one
+
+
+# --- the built-ins use the public plugin surface only ---------------------------------------------
+
+def fusionctl_imports(path: Path) -> set[str]:
+    """Every fusionctl module the source file ``path`` imports (at any depth of its code)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names = [node.module] if node.module != "fusionctl" else [f"fusionctl.{a.name}" for a in node.names]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        else:
+            continue
+        found |= {n for n in names if n == "fusionctl" or n.startswith("fusionctl.")}
+    return found
+
+
+def test_the_builtin_estimators_import_only_fusionctl_plugin_from_fusionctl():
+    import fusionctl_estimators
+
+    files = sorted(Path(fusionctl_estimators.__file__).parent.glob("*.py"))
+    assert len(files) >= 5
+    for path in files:
+        extra = fusionctl_imports(path) - {"fusionctl.plugin"}
+        assert not extra, f"plugins/fusionctl_estimators/{path.name} imports {sorted(extra)}; use fusionctl.plugin"
+
+
+def test_the_import_check_sees_every_form_of_import(tmp_path):
+    src = tmp_path / "m.py"
+    src.write_text("import fusionctl.core.robot\nfrom fusionctl import errors\n"
+                   "def f():\n    from fusionctl.estimators import registry\nfrom fusionctl_estimators import fk\n")
+    assert fusionctl_imports(src) == {"fusionctl.core.robot", "fusionctl.errors", "fusionctl.estimators"}
+
+
+def test_the_builtin_estimators_are_written_for_plugin_api_2():
+    from fusionctl.plugin import API_VERSION, Estimator
+
+    reg = registry()
+    for name in ("rpd", "fk", "complementary", "ekf", "ekf-elastic"):
+        cls = reg.load(name)
+        assert issubclass(cls, Estimator) and cls.api_version == API_VERSION, name
