@@ -26,6 +26,7 @@ import polars as pl
 import tomli_w
 
 from fusionctl import __version__
+from fusionctl.core.ik import solve_ik_path
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.io.atomic import write_text
 from fusionctl.io.parquet import write_table
@@ -108,22 +109,6 @@ def _profile(waypoints: np.ndarray, feed: float, t: np.ndarray, t_start: float,
     return pos, seg, since
 
 
-def _ik(kin: RobotKinematics, targets: np.ndarray, R_des: np.ndarray, q0: np.ndarray) -> np.ndarray:
-    """Joint angles reaching each target (tool frame) with orientation R_des, by Newton steps."""
-    out = np.empty((len(targets), 6))
-    q = q0.copy()
-    for k, p in enumerate(targets):
-        for _ in range(6):
-            T = kin.pose(q, "tool")
-            err = np.concatenate([p - T[:3, 3], pin.log3(R_des @ T[:3, :3].T)])
-            if np.linalg.norm(err) < 1e-10:
-                break
-            J = kin.jacobian(q, "tool")
-            q = q + np.linalg.solve(J, err)
-        out[k] = q
-    return out
-
-
 def _to_device(t_ref_s: np.ndarray, clock: dict) -> np.ndarray:
     off, drift, epoch = clock["offset_s"], clock["drift_ppm"] * 1e-6, clock["epoch_device_s"]
     return (t_ref_s - off + drift * epoch) / (1.0 + drift)
@@ -183,7 +168,7 @@ def write_synthetic_run(root: str | Path, *, path: str = "triangle", feed_mm_s: 
 
     # joint angles at 100 Hz by IK, splined to 500 Hz
     sub = slice(None, None, 5)
-    q_sub = _ik(kin, tcp[sub], T_home[:3, :3], Q_HOME)
+    q_sub = solve_ik_path(kin, tcp[sub], T_home[:3, :3], Q_HOME)
     from scipy.interpolate import CubicSpline
 
     spline = CubicSpline(t_rel[sub], q_sub, axis=0)

@@ -12,9 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import pinocchio as pin
-from scipy.linalg.lapack import dgesv
 
+from fusionctl.core import ik
 from fusionctl.core import paths as P
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.robot import rpy_matrix
@@ -46,35 +45,18 @@ class IKError(SimulationError):
     """The controller model cannot reach a commanded pose."""
 
 
-def solve_ik(kin: RobotKinematics, T_target: np.ndarray, q0: np.ndarray, *, frame: str = "tool",
-             tol: float = 1e-12, max_iter: int = 100, damping: float = 1e-10) -> np.ndarray:
-    """Joint angles putting ``frame`` at ``T_target`` (4x4), by damped least squares from ``q0``.
-
-    Newton steps on the SE(3) log error in the frame's local coordinates; raises IKError
-    when it does not converge (pose out of reach or a singularity on the way).
-    """
-    model, data = kin.model, kin.data
-    fid = kin.frame_id(frame)
-    target = pin.SE3(np.asarray(T_target[:3, :3], float), np.asarray(T_target[:3, 3], float))
-    q = np.array(q0, dtype=float)
-    eye = np.eye(6)
-    for _ in range(max_iter):
-        pin.forwardKinematics(model, data, q)
-        err = pin.log6(pin.updateFramePlacement(model, data, fid).actInv(target)).vector
-        if err @ err < tol * tol:
-            return q
-        J = pin.computeFrameJacobian(model, data, q, fid, pin.ReferenceFrame.LOCAL)
-        _, _, dq, info = dgesv(J @ J.T + damping * eye, err)   # LAPACK directly: the 6x6 solve is the hot path
-        if info != 0:
-            raise IKError(f"the controller model is singular at q = {np.round(q, 4).tolist()} rad; "
-                          "move [simulate.path] centre_m away from the workspace boundary.")
-        dq = J.T @ dq
-        step = np.max(np.abs(dq))
-        if step > 0.2:   # keep Newton on the current branch for far targets
-            dq *= 0.2 / step
-        q = q + dq
-    raise IKError(f"the controller model cannot reach the pose at {np.round(T_target[:3, 3], 4).tolist()} m "
-                  "(inverse kinematics did not converge); move [simulate.path] centre_m inside the workspace.")
+def solve_ik(kin: RobotKinematics, T_target: np.ndarray, q0: np.ndarray, *, frame: str = "tool") -> np.ndarray:
+    """Joint angles putting ``frame`` at ``T_target`` (4x4) in the controller model
+    (``fusionctl.core.ik.solve_ik``); IKError telling the user what to change when it fails."""
+    try:
+        return ik.solve_ik(kin, T_target, q0, frame=frame)
+    except ik.IKFailure as exc:
+        if exc.singular:
+            raise IKError(f"the controller model is singular at q = {np.round(exc.q, 4).tolist()} rad; "
+                          "move [simulate.path] centre_m away from the workspace boundary.") from None
+        raise IKError(f"the controller model cannot reach the pose at {np.round(exc.position, 4).tolist()} m "
+                      "(inverse kinematics did not converge); move [simulate.path] centre_m inside the "
+                      "workspace.") from None
 
 
 def _derivatives(q: np.ndarray, rate: float) -> tuple[np.ndarray, np.ndarray]:

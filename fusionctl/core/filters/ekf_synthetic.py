@@ -26,6 +26,7 @@ from fusionctl.core.filters.ekf_problem import Measurements
 from fusionctl.core.filters.ekf_models import (
     TABLE2_SIGMA_ENCODER_RAD, TABLE2_SIGMA_IMU_M_S2, TABLE2_SIGMA_OPTICAL_M_S,
 )
+from fusionctl.core.ik import solve_ik_path
 from fusionctl.core.kinematics import FRAMES_LOCAL, RobotKinematics
 from fusionctl.core.robot import N_JOINTS
 
@@ -48,23 +49,9 @@ def _tcp_path(t: np.ndarray, amp_m: float, w: float) -> np.ndarray:
 
 
 def _ik_path(kin: RobotKinematics, q0: np.ndarray, t: np.ndarray, amp_m: float, w: float) -> np.ndarray:
-    """Joint angles that put the tool on the planar path with the start orientation (Newton)."""
+    """Joint angles that put the tool on the planar path with the start orientation."""
     T0 = kin.pose(q0, "tool")
-    target = T0[:3, 3] + _tcp_path(t, amp_m, w)
-    fid = kin.frame_id("tool")
-    q = q0.copy()
-    out = np.empty((t.size, N_JOINTS))
-    for k in range(t.size):
-        goal = pin.SE3(T0[:3, :3], target[k])
-        for _ in range(20):
-            pin.forwardKinematics(kin.model, kin.data, q)
-            err = pin.log6(pin.updateFramePlacement(kin.model, kin.data, fid).actInv(goal)).vector
-            if np.abs(err).max() < 1e-13:
-                break
-            J = pin.computeFrameJacobian(kin.model, kin.data, q, fid, FRAMES_LOCAL)
-            q = q + np.linalg.solve(J, err)
-        out[k] = q
-    return out
+    return solve_ik_path(kin, T0[:3, 3] + _tcp_path(t, amp_m, w), T0[:3, :3], q0)
 
 
 def synthetic_run(kin: RobotKinematics, *, duration_s: float = 2.0, seed: int = 0,
