@@ -408,3 +408,97 @@ def test_the_plugin_surface_re_exports_the_maths_lazily():
     assert set(plugin.__all__) <= set(dir(plugin))
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         plugin.nope
+
+
+# --- fusionctl.testing: the plugin authors' hand-made run and check --------------------------------
+
+def test_make_aligned_run_has_the_three_streams_at_their_rates_and_exact_signals():
+    from fusionctl.testing import synthetic_run
+
+    run = synthetic_run(duration_s=1.0)
+    aligned = run.aligned
+    assert sorted(aligned.streams) == ["imu", "optical", "robot"]
+    for stream, hz in (("robot", 500), ("optical", 490), ("imu", 100)):
+        dt = np.diff(aligned.t_ns(stream)) * 1e-9
+        np.testing.assert_allclose(dt, 1 / hz, atol=2e-9)
+    tcp = aligned.columns("robot", ("actual_TCP_pose_0", "actual_TCP_pose_1", "actual_TCP_pose_2"))
+    np.testing.assert_allclose(tcp, run.truth.tcp, atol=0)
+    q = aligned.columns("robot", [f"actual_q_{i}" for i in range(6)])
+    np.testing.assert_allclose(run.robot.kinematics.positions(q, "tool"), run.truth.tcp, atol=1e-12)
+
+
+def test_make_aligned_run_takes_a_subset_of_streams_and_refuses_unknown_ones():
+    from fusionctl.testing import make_aligned_run
+
+    assert sorted(make_aligned_run(duration_s=0.2, streams=("robot",)).streams) == ["robot"]
+    with pytest.raises(ValueError, match="unknown stream"):
+        make_aligned_run(streams=("robot", "tracker"))
+
+
+def test_check_estimator_passes_the_builtin_fk_within_a_nanometre():
+    from fusionctl.plugin import Estimate as Estimate2
+    from fusionctl.testing import check_estimator
+    from fusionctl_estimators.fk import FKEstimator
+
+    est = check_estimator(FKEstimator, max_error_m=1e-9)
+    assert isinstance(est, Estimate2) and est.quat is not None
+
+
+def test_check_estimator_says_what_is_wrong():
+    from fusionctl.plugin import Estimator as Estimator2
+    from fusionctl.testing import check_estimator
+
+    @dataclass(frozen=True)
+    class Cfg:
+        gain: float = param(0.5, unit="1/s", doc="a gain")
+
+    class Fine(Estimator2[Cfg]):
+        """Returns the controller's TCP plus an offset of ``gain`` mm on x."""
+
+        name = "fine"
+        version = "1"
+        requires = ("robot",)
+        Config = Cfg
+
+        def run(self, ctx):
+            xyz = ctx.aligned.columns("robot", ("actual_TCP_pose_0", "actual_TCP_pose_1", "actual_TCP_pose_2"))
+            return Estimate(t_ns=ctx.aligned.t_ns("robot"), xyz=xyz + [ctx.config.gain * 1e-3, 0, 0])
+
+    check_estimator(Fine, {"gain": 0.0}, max_error_m=1e-12)
+    with pytest.raises(AssertionError, match=r"0.0005 m from the truth, more than max_error_m = 0.0001"):
+        check_estimator(Fine, max_error_m=1e-4)
+    with pytest.raises(AssertionError, match="cannot be built.*unknown key"):
+        check_estimator(Fine, {"gian": 1.0})
+
+    class NeedsTracker(Fine):
+        """Needs the tracker."""
+        name = "needs-tracker"
+        requires = ("robot", "tracker")
+    with pytest.raises(AssertionError, match="requires stream.s. tracker, which the synthetic run does not have"):
+        check_estimator(NeedsTracker)
+
+    class Nan(Fine):
+        """Returns NaN."""
+        name = "nan"
+
+        def run(self, ctx):
+            est = super().run(ctx)
+            est.xyz[3, 1] = np.nan
+            return est
+    with pytest.raises(AssertionError, match=r"check_estimator\(.*Nan'\): .*not finite .* at row 3"):
+        check_estimator(Nan)
+
+    @dataclass(frozen=True)
+    class Undocumented:
+        gain: float = 0.5
+
+    class NoDoc(Fine):
+        """No doc on its option."""
+        name = "no-doc"
+        Config = Undocumented
+    with pytest.raises(AssertionError, match="config field 'gain' has no doc"):
+        check_estimator(NoDoc)
+    with pytest.raises(AssertionError, match="name 'Bad Name' must be lower-case letters and digits"):
+        check_estimator(type("Renamed", (Fine,), {"name": "Bad Name"}))
+    with pytest.raises(AssertionError, match="'version' must be a non-empty string"):
+        check_estimator(type("NoVersion", (Fine,), {"version": ""}))

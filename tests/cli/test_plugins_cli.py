@@ -16,6 +16,7 @@ from tests.support.aligned_run import SERVO_LAG_S, make_run
 from click.testing import CliRunner
 
 import fusionctl.estimators as est
+from fusionctl import registry as entry_point_registry
 from fusionctl.cli import cli
 from fusionctl.io.parquet import read_table
 from fusionctl_estimators.complementary import ComplementaryEstimator
@@ -90,6 +91,7 @@ def installed_example(tmp_path_factory):
 
 def test_example_package_registers_and_runs_end_to_end(installed_example, monkeypatch, tmp_path):
     monkeypatch.syspath_prepend(str(installed_example))
+    entry_point_registry.refresh()       # the registry caches the look-up: installed mid-process
     try:
         res = _invoke("plugins", "--json")
         target = {e["name"]: e for e in json.loads(res.stdout)}["target"]
@@ -120,3 +122,4 @@ def test_example_package_registers_and_runs_end_to_end(installed_example, monkey
         assert res.exit_code == 2 and "key 'lag_s'" in res.stderr and "must not be negative" in res.stderr
     finally:
         sys.modules.pop("fusionctl_example_estimator", None)
+        entry_point_registry.refresh()
