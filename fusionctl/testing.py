@@ -30,7 +30,7 @@ from fusionctl.config import build_config, field_info
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.robot import Calibration
 from fusionctl.errors import FusionError
-from fusionctl.estimators import call_estimator, check_estimator_class, config_to_dict
+from fusionctl.estimators import call_estimator, check_estimator_class, config_to_dict, registry
 from fusionctl.plugin import AlignedRun, Estimate, RobotContext, RunContext
 from fusionctl.robots import load_robot, load_tool
 
@@ -214,5 +214,18 @@ def check_estimator(cls: type, config: Mapping[str, Any] | None = None, *, run: 
     return estimate
 
 
+def load_registered(name: str) -> type:
+    """The class installed under entry-point name ``name`` (group ``fusionctl.estimators``);
+    AssertionError with the registry's reason when it is missing or broken."""
+    reg = registry()
+    if name not in reg:
+        raise AssertionError(f"no estimator '{name}' is registered (installed: {', '.join(reg.names()) or 'none'}); "
+                             "install the package (pip install -e .) and check its [project.entry-points] table")
+    info = reg.info(name)
+    if info.error is not None:
+        raise AssertionError(f"estimator '{name}' is registered but broken: {info.error}")
+    return info.cls
+
+
 __all__ = ["AMP", "FREQ", "Q0", "SERVO_LAG_S", "STREAMS", "SyntheticRun", "Truth", "check_estimator", "joint_motion",
-           "make_aligned_run", "synthetic_run", "synthetic_streams"]
+           "load_registered", "make_aligned_run", "synthetic_run", "synthetic_streams"]

@@ -502,3 +502,16 @@ def test_check_estimator_says_what_is_wrong():
         check_estimator(type("Renamed", (Fine,), {"name": "Bad Name"}))
     with pytest.raises(AssertionError, match="'version' must be a non-empty string"):
         check_estimator(type("NoVersion", (Fine,), {"version": ""}))
+
+
+def test_load_registered_returns_the_class_or_says_why_not(plugin_dir, monkeypatch):
+    import fusionctl.estimators as est
+    from fusionctl.testing import load_registered
+
+    monkeypatch.setattr(est, "_installed_entry_points",
+                        lambda: [_ep("fixed", "lazy_plugin_ok:Fixed"), _ep("needsdep", "lazy_plugin_broken:X")])
+    assert load_registered("fixed").name == "fixed"
+    with pytest.raises(AssertionError, match="'needsdep' is registered but broken: cannot be imported"):
+        load_registered("needsdep")
+    with pytest.raises(AssertionError, match=r"no estimator 'nope' is registered \(installed: fixed, needsdep\)"):
+        load_registered("nope")

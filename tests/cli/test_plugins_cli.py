@@ -104,6 +104,7 @@ def test_example_package_registers_and_runs_end_to_end(installed_example, monkey
         truth = make_run(root, duration_s=1.0, streams=("robot",))
         res = _invoke("run", root, "-e", "target", "--set", f"lag_s={SERVO_LAG_S}")
         assert res.exit_code == 0, res.stderr
+        assert "deprecated" not in res.stderr          # the example is written for plugin API 2
         df, meta = read_table(root / "estimates" / "target.parquet", schema="estimate")
         assert meta["estimator"]["package"] == "fusionctl-example-estimator"
         assert meta["estimator"]["config"] == {"lag_s": SERVO_LAG_S}
@@ -123,3 +124,45 @@ def test_example_package_registers_and_runs_end_to_end(installed_example, monkey
     finally:
         sys.modules.pop("fusionctl_example_estimator", None)
         entry_point_registry.refresh()
+
+
+LEGACY_PLUGIN = """
+from dataclasses import dataclass
+from fusionctl.estimators import Estimate, Estimator, param
+
+class Legacy(Estimator):
+    \"\"\"An API-1 plugin: run(self, aligned, robot, config), no api_version.\"\"\"
+    name = "legacy"
+    version = "1"
+    requires = ("robot",)
+
+    @dataclass(frozen=True)
+    class Config:
+        dz_m: float = param(0.001, unit="m", doc="offset along base z")
+
+    def run(self, aligned, robot, config):
+        xyz = aligned.columns("robot", ("actual_TCP_pose_0", "actual_TCP_pose_1", "actual_TCP_pose_2"))
+        return Estimate(t_ns=aligned.t_ns("robot"), xyz=xyz + [0.0, 0.0, config.dz_m])
+"""
+
+
+def test_an_api_1_plugin_runs_with_one_deprecation_warning_naming_it(monkeypatch, tmp_path):
+    (tmp_path / "plugins_cli_legacy.py").write_text(LEGACY_PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    real = list(est._installed_entry_points())
+    monkeypatch.setattr(est, "_installed_entry_points",
+                        lambda: real + [EntryPoint("legacy", "plugins_cli_legacy:Legacy", est.GROUP)])
+    root = tmp_path / "run"
+    truth = make_run(root, duration_s=0.4, streams=("robot",))
+    try:
+        # twice in one process: one warning
+        res = _invoke("run", root, "-e", "legacy", "-e", "legacy", "--label", "a", "--label", "b")
+    finally:
+        sys.modules.pop("plugins_cli_legacy", None)
+    assert res.exit_code == 0, res.stderr
+    assert res.stderr.count("deprecated plugin API 1") == 1, res.stderr
+    assert "estimator 'legacy' (plugins_cli_legacy.Legacy)" in res.stderr
+    assert "subclass fusionctl.plugin.Estimator and implement run(self, ctx)" in res.stderr
+    for label in ("a", "b"):
+        xyz = read_table(root / "estimates" / f"{label}.parquet")[0].select("x", "y", "z").to_numpy()
+        np.testing.assert_allclose(xyz - truth.tcp, np.tile([0.0, 0.0, 0.001], (len(xyz), 1)), atol=1e-15)
