@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import sys
 import textwrap
 from dataclasses import dataclass
@@ -515,3 +516,61 @@ def test_load_registered_returns_the_class_or_says_why_not(plugin_dir, monkeypat
         load_registered("needsdep")
     with pytest.raises(AssertionError, match=r"no estimator 'nope' is registered \(installed: fixed, needsdep\)"):
         load_registered("nope")
+
+
+# --- the entry-point group is read through fusionctl.registry only ---------------------------------
+
+def test_the_registry_and_the_campaign_read_the_group_through_fusionctl_registry(plugin_dir, monkeypatch):
+    import fusionctl.registry as entry_point_registry
+    from fusionctl.campaign import plugins as campaign_plugins
+
+    seen = []
+
+    def fake(group):
+        seen.append(group)
+        return (_ep("fixed", "lazy_plugin_ok:Fixed"), _ep("twice", "lazy_plugin_ok:Fixed"),
+                _ep("twice", "lazy_plugin_broken:X"))
+
+    monkeypatch.setattr(entry_point_registry, "entry_points", fake)
+    reg = registry()
+    assert reg.names() == ["fixed", "twice"] and "lazy_plugin_ok" not in sys.modules   # still lazy
+    assert "registered twice" in reg.info("twice").error
+    assert campaign_plugins.plugin_names() == ["fixed", "twice"]
+    assert seen == ["fusionctl.estimators", "fusionctl.estimators"]
+
+
+def reads_entry_points(source: str) -> bool:
+    """Does ``source`` call importlib.metadata's entry_points (under any import form)?"""
+    tree = ast.parse(source)
+    functions, modules = set(), set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module == "importlib.metadata":
+            functions |= {a.asname or a.name for a in node.names if a.name == "entry_points"}
+        elif isinstance(node, ast.ImportFrom) and node.module == "importlib":
+            modules |= {a.asname or a.name for a in node.names if a.name == "metadata"}
+        elif isinstance(node, ast.Import):
+            modules |= {a.asname or a.name for a in node.names if a.name == "importlib.metadata"}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call):
+            f = node.func
+            if isinstance(f, ast.Name) and f.id in functions:
+                return True
+            if isinstance(f, ast.Attribute) and f.attr == "entry_points" and ast.unparse(f.value) in modules:
+                return True
+    return False
+
+
+def test_the_entry_point_check_sees_every_import_form():
+    assert reads_entry_points("from importlib.metadata import entry_points as e\ne(group='x')")
+    assert reads_entry_points("import importlib.metadata\nimportlib.metadata.entry_points()")
+    assert reads_entry_points("from importlib import metadata as md\nmd.entry_points()")
+    assert not reads_entry_points("from fusionctl import registry\nregistry.entry_points('x')")
+
+
+def test_no_module_but_fusionctl_registry_reads_entry_points():
+    import fusionctl
+
+    root = Path(fusionctl.__file__).parent
+    readers = [p.relative_to(root).as_posix() for p in sorted(root.rglob("*.py"))
+               if reads_entry_points(p.read_text(encoding="utf-8"))]
+    assert readers == ["registry.py"], readers
