@@ -13,10 +13,21 @@ import numpy as np
 import polars as pl
 import pytest
 
+import fusionctl
+import fusionctl.estimators as est
+import fusionctl.plugin as plugin
+import fusionctl.registry as entry_point_registry
+from fusionctl.campaign import plugins as campaign_plugins
+from fusionctl.core import elastic
+from fusionctl.core.filters import ekf
 from fusionctl.errors import ConfigError, EstimatorError
 from fusionctl.estimators import (
-    AlignedRun, Estimate, Estimator, check_estimator_class, param, registry,
+    AlignedRun, Estimate, Estimator, call_estimator, check_estimator_class, param, registry,
 )
+from fusionctl.plugin import API_VERSION, RunContext
+from fusionctl.plugin import Estimator as PluginEstimator
+from fusionctl.testing import check_estimator, load_registered, make_aligned_run, synthetic_run
+from fusionctl_estimators.fk import FKEstimator
 
 
 def _estimate(n=5, **kw):
@@ -313,8 +324,6 @@ def test_installed_registry_has_the_builtins():
 # --- plugin API 2: fusionctl.plugin, RunContext, the API-1 compatibility path ----------------------
 
 def _context(config, *, plugin="good2", sink=None, start_ns=10**9):
-    from fusionctl.plugin import RunContext
-
     robot_df = pl.DataFrame({"t_ns": np.arange(5, dtype=np.int64) * 2_000_000 + 10**9})
     extra = {} if sink is None else {"warning_sink": sink}
     return RunContext(aligned=_aligned(robot=robot_df), robot=None, config=config, plugin=plugin,
@@ -322,14 +331,11 @@ def _context(config, *, plugin="good2", sink=None, start_ns=10**9):
 
 
 def test_an_api_2_plugin_gets_one_run_context_and_can_warn():
-    from fusionctl.estimators import call_estimator
-    from fusionctl.plugin import API_VERSION, Estimator as Estimator2, RunContext
-
     @dataclass(frozen=True)
     class GainConfig:
         gain: float = param(0.5, unit="1/s", doc="a gain")
 
-    class Good2(Estimator2[GainConfig]):
+    class Good2(PluginEstimator[GainConfig]):
         name = "good2"
         version = "1"
         requires = ("robot",)
@@ -353,7 +359,6 @@ def test_warn_reaches_stderr_by_default(capsys):
 
 
 def test_an_api_1_plugin_still_runs_with_one_deprecation_warning_naming_it(capsys):
-    from fusionctl.estimators import call_estimator
 
     class Old(Good):        # run(self, aligned, robot, config), no api_version
         pass
@@ -375,14 +380,12 @@ def test_an_api_1_plugin_still_runs_with_one_deprecation_warning_naming_it(capsy
 
 
 def test_the_api_version_and_run_signature_are_checked():
-    from fusionctl.plugin import Estimator as Estimator2
-
     class Future(Good):
         api_version = 3
     with pytest.raises(EstimatorError, match="written for plugin API 3; this fusionctl provides API 2"):
         check_estimator_class(Future, "good")
 
-    class OldSignature(Estimator2):
+    class OldSignature(PluginEstimator):
         name = "good"
         version = "1"
 
@@ -391,7 +394,7 @@ def test_the_api_version_and_run_signature_are_checked():
     with pytest.raises(EstimatorError, match=r"run must take one argument besides self: run\(self, ctx"):
         check_estimator_class(OldSignature, "good")
 
-    class NoRun2(Estimator2):
+    class NoRun2(PluginEstimator):
         name = "good"
         version = "1"
     with pytest.raises(EstimatorError, match=r"does not implement run\(ctx\)"):
@@ -399,10 +402,6 @@ def test_the_api_version_and_run_signature_are_checked():
 
 
 def test_the_plugin_surface_re_exports_the_maths_lazily():
-    import fusionctl.plugin as plugin
-    from fusionctl.core import elastic
-    from fusionctl.core.filters import ekf
-
     assert plugin.run_ekf is ekf.run_ekf and plugin.elastic is elastic
     for name in plugin.__all__:
         assert getattr(plugin, name) is not None, name
@@ -414,8 +413,6 @@ def test_the_plugin_surface_re_exports_the_maths_lazily():
 # --- fusionctl.testing: the plugin authors' hand-made run and check --------------------------------
 
 def test_make_aligned_run_has_the_three_streams_at_their_rates_and_exact_signals():
-    from fusionctl.testing import synthetic_run
-
     run = synthetic_run(duration_s=1.0)
     aligned = run.aligned
     assert sorted(aligned.streams) == ["imu", "optical", "robot"]
@@ -429,31 +426,23 @@ def test_make_aligned_run_has_the_three_streams_at_their_rates_and_exact_signals
 
 
 def test_make_aligned_run_takes_a_subset_of_streams_and_refuses_unknown_ones():
-    from fusionctl.testing import make_aligned_run
-
     assert sorted(make_aligned_run(duration_s=0.2, streams=("robot",)).streams) == ["robot"]
     with pytest.raises(ValueError, match="unknown stream"):
         make_aligned_run(streams=("robot", "tracker"))
 
 
 def test_check_estimator_passes_the_builtin_fk_within_a_nanometre():
-    from fusionctl.plugin import Estimate as Estimate2
-    from fusionctl.testing import check_estimator
-    from fusionctl_estimators.fk import FKEstimator
-
     est = check_estimator(FKEstimator, max_error_m=1e-9)
-    assert isinstance(est, Estimate2) and est.quat is not None
+    assert isinstance(est, Estimate) and est.quat is not None
 
 
 def test_check_estimator_says_what_is_wrong():
-    from fusionctl.plugin import Estimator as Estimator2
-    from fusionctl.testing import check_estimator
 
     @dataclass(frozen=True)
     class Cfg:
         gain: float = param(0.5, unit="1/s", doc="a gain")
 
-    class Fine(Estimator2[Cfg]):
+    class Fine(PluginEstimator[Cfg]):
         """Returns the controller's TCP plus an offset of ``gain`` mm on x."""
 
         name = "fine"
@@ -506,9 +495,6 @@ def test_check_estimator_says_what_is_wrong():
 
 
 def test_load_registered_returns_the_class_or_says_why_not(plugin_dir, monkeypatch):
-    import fusionctl.estimators as est
-    from fusionctl.testing import load_registered
-
     monkeypatch.setattr(est, "_installed_entry_points",
                         lambda: [_ep("fixed", "lazy_plugin_ok:Fixed"), _ep("needsdep", "lazy_plugin_broken:X")])
     assert load_registered("fixed").name == "fixed"
@@ -521,9 +507,6 @@ def test_load_registered_returns_the_class_or_says_why_not(plugin_dir, monkeypat
 # --- the entry-point group is read through fusionctl.registry only ---------------------------------
 
 def test_the_registry_and_the_campaign_read_the_group_through_fusionctl_registry(plugin_dir, monkeypatch):
-    import fusionctl.registry as entry_point_registry
-    from fusionctl.campaign import plugins as campaign_plugins
-
     seen = []
 
     def fake(group):
@@ -568,8 +551,6 @@ def test_the_entry_point_check_sees_every_import_form():
 
 
 def test_no_module_but_fusionctl_registry_reads_entry_points():
-    import fusionctl
-
     root = Path(fusionctl.__file__).parent
     readers = [p.relative_to(root).as_posix() for p in sorted(root.rglob("*.py"))
                if reads_entry_points(p.read_text(encoding="utf-8"))]

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
+import fusionctl_estimators
 import pytest
 from tests.support.aligned_run import Q0, make_run
 
@@ -18,6 +19,8 @@ from fusionctl.io.parquet import read_table, write_table
 from fusionctl.robots import load_robot, load_tool
 from fusionctl.stages.run import load_aligned, robot_context, run_estimator
 from fusionctl.rundir import read_run_toml
+from fusionctl.plugin import API_VERSION, Estimator
+from fusionctl.testing import check_estimator, load_registered, synthetic_run
 
 ALL_OPTICAL = {"optical_max_transverse_m_s": 10.0}   # the hand-made sensors have no transverse error
 CAL = Calibration(robot="ur5e", delta_theta=(1e-3, -5e-4, 3e-4, 2e-4, 0.0, 0.0),
@@ -324,8 +327,6 @@ def fusionctl_imports(path: Path) -> set[str]:
 
 
 def test_the_builtin_estimators_import_only_fusionctl_plugin_from_fusionctl():
-    import fusionctl_estimators
-
     files = sorted(Path(fusionctl_estimators.__file__).parent.glob("*.py"))
     assert len(files) >= 5
     for path in files:
@@ -341,9 +342,13 @@ def test_the_import_check_sees_every_form_of_import(tmp_path):
 
 
 def test_the_builtin_estimators_are_written_for_plugin_api_2():
-    from fusionctl.plugin import API_VERSION, Estimator
-
     reg = registry()
     for name in ("rpd", "fk", "complementary", "ekf", "ekf-elastic"):
         cls = reg.load(name)
         assert issubclass(cls, Estimator) and cls.api_version == API_VERSION, name
+
+
+@pytest.mark.parametrize("name, max_error_m", [("rpd", 1e-12), ("fk", 1e-12), ("complementary", 1e-7),
+                                               ("ekf", 5e-5)])
+def test_every_builtin_passes_the_plugin_authors_check(name, max_error_m):
+    check_estimator(load_registered(name), run=synthetic_run(duration_s=1.0), max_error_m=max_error_m)
