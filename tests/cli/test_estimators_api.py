@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import sys
 import textwrap
 from dataclasses import dataclass
@@ -12,10 +13,21 @@ import numpy as np
 import polars as pl
 import pytest
 
+import fusionctl
+import fusionctl.estimators as est
+import fusionctl.plugin as plugin
+import fusionctl.registry as entry_point_registry
+from fusionctl.campaign import plugins as campaign_plugins
+from fusionctl.core import elastic
+from fusionctl.core.filters import ekf
 from fusionctl.errors import ConfigError, EstimatorError
 from fusionctl.estimators import (
-    AlignedRun, Estimate, Estimator, check_estimator_class, param, registry,
+    AlignedRun, Estimate, Estimator, call_estimator, check_estimator_class, param, registry,
 )
+from fusionctl.plugin import API_VERSION, RunContext
+from fusionctl.plugin import Estimator as PluginEstimator
+from fusionctl.testing import check_estimator, load_registered, make_aligned_run, synthetic_run
+from fusionctl_estimators.fk import FKEstimator
 
 
 def _estimate(n=5, **kw):
@@ -307,3 +319,239 @@ def test_installed_registry_has_the_builtins():
         info = reg.info(name)
         assert info.ok, info.error
         assert info.package == "fusionctl"
+
+
+# --- plugin API 2: fusionctl.plugin, RunContext, the API-1 compatibility path ----------------------
+
+def _context(config, *, plugin="good2", sink=None, start_ns=10**9):
+    robot_df = pl.DataFrame({"t_ns": np.arange(5, dtype=np.int64) * 2_000_000 + 10**9})
+    extra = {} if sink is None else {"warning_sink": sink}
+    return RunContext(aligned=_aligned(robot=robot_df), robot=None, config=config, plugin=plugin,
+                      start_ns=start_ns, **extra)
+
+
+def test_an_api_2_plugin_gets_one_run_context_and_can_warn():
+    @dataclass(frozen=True)
+    class GainConfig:
+        gain: float = param(0.5, unit="1/s", doc="a gain")
+
+    class Good2(PluginEstimator[GainConfig]):
+        name = "good2"
+        version = "1"
+        requires = ("robot",)
+        Config = GainConfig
+
+        def run(self, ctx: RunContext[GainConfig]) -> Estimate:
+            ctx.warn(f"gain {ctx.config.gain} on {ctx.run_name}, {ctx.seconds(ctx.start_ns + 2 * 10**9)} s")
+            return _estimate()
+
+    assert API_VERSION == 2 and Good2.api_version == 2
+    check_estimator_class(Good2, "good2")
+    said = []
+    est = call_estimator(Good2, _context(GainConfig(gain=2.0), sink=said.append))
+    assert isinstance(est, Estimate)
+    assert said == ["warning: r1: estimator 'good2': gain 2.0 on r1, 2.0 s"]
+
+
+def test_warn_reaches_stderr_by_default(capsys):
+    _context(None).warn("the optical stream is short")
+    assert capsys.readouterr().err == "warning: r1: estimator 'good2': the optical stream is short\n"
+
+
+def test_an_api_1_plugin_still_runs_with_one_deprecation_warning_naming_it(capsys):
+
+    class Old(Good):        # run(self, aligned, robot, config), no api_version
+        pass
+
+    seen = []
+
+    def run(self, aligned, robot, config):
+        seen.append((aligned.name, robot, config.gain))
+        return _estimate()
+
+    Old.run = run
+    for _ in range(2):
+        assert isinstance(call_estimator(Old, _context(Old.Config(gain=0.25), plugin="good")), Estimate)
+    assert seen == [("r1", None, 0.25)] * 2
+    err = capsys.readouterr().err
+    assert err.count("deprecated plugin API 1") == 1, err         # once per class and process
+    assert "estimator 'good'" in err and f"{Old.__module__}.{Old.__qualname__}" in err
+    assert "subclass fusionctl.plugin.Estimator and implement run(self, ctx)" in err
+
+
+def test_the_api_version_and_run_signature_are_checked():
+    class Future(Good):
+        api_version = 3
+    with pytest.raises(EstimatorError, match="written for plugin API 3; this fusionctl provides API 2"):
+        check_estimator_class(Future, "good")
+
+    class OldSignature(PluginEstimator):
+        name = "good"
+        version = "1"
+
+        def run(self, aligned, robot, config):
+            return _estimate()
+    with pytest.raises(EstimatorError, match=r"run must take one argument besides self: run\(self, ctx"):
+        check_estimator_class(OldSignature, "good")
+
+    class NoRun2(PluginEstimator):
+        name = "good"
+        version = "1"
+    with pytest.raises(EstimatorError, match=r"does not implement run\(ctx\)"):
+        check_estimator_class(NoRun2, "good")
+
+
+def test_the_plugin_surface_re_exports_the_maths_lazily():
+    assert plugin.run_ekf is ekf.run_ekf and plugin.elastic is elastic
+    for name in plugin.__all__:
+        assert getattr(plugin, name) is not None, name
+    assert set(plugin.__all__) <= set(dir(plugin))
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        plugin.nope
+
+
+# --- fusionctl.testing: the plugin authors' hand-made run and check --------------------------------
+
+def test_make_aligned_run_has_the_three_streams_at_their_rates_and_exact_signals():
+    run = synthetic_run(duration_s=1.0)
+    aligned = run.aligned
+    assert sorted(aligned.streams) == ["imu", "optical", "robot"]
+    for stream, hz in (("robot", 500), ("optical", 490), ("imu", 100)):
+        dt = np.diff(aligned.t_ns(stream)) * 1e-9
+        np.testing.assert_allclose(dt, 1 / hz, atol=2e-9)
+    tcp = aligned.columns("robot", ("actual_TCP_pose_0", "actual_TCP_pose_1", "actual_TCP_pose_2"))
+    np.testing.assert_allclose(tcp, run.truth.tcp, atol=0)
+    q = aligned.columns("robot", [f"actual_q_{i}" for i in range(6)])
+    np.testing.assert_allclose(run.robot.kinematics.positions(q, "tool"), run.truth.tcp, atol=1e-12)
+
+
+def test_make_aligned_run_takes_a_subset_of_streams_and_refuses_unknown_ones():
+    assert sorted(make_aligned_run(duration_s=0.2, streams=("robot",)).streams) == ["robot"]
+    with pytest.raises(ValueError, match="unknown stream"):
+        make_aligned_run(streams=("robot", "tracker"))
+
+
+def test_check_estimator_passes_the_builtin_fk_within_a_nanometre():
+    est = check_estimator(FKEstimator, max_error_m=1e-9)
+    assert isinstance(est, Estimate) and est.quat is not None
+
+
+def test_check_estimator_says_what_is_wrong():
+
+    @dataclass(frozen=True)
+    class Cfg:
+        gain: float = param(0.5, unit="1/s", doc="a gain")
+
+    class Fine(PluginEstimator[Cfg]):
+        """Returns the controller's TCP plus an offset of ``gain`` mm on x."""
+
+        name = "fine"
+        version = "1"
+        requires = ("robot",)
+        Config = Cfg
+
+        def run(self, ctx):
+            xyz = ctx.aligned.columns("robot", ("actual_TCP_pose_0", "actual_TCP_pose_1", "actual_TCP_pose_2"))
+            return Estimate(t_ns=ctx.aligned.t_ns("robot"), xyz=xyz + [ctx.config.gain * 1e-3, 0, 0])
+
+    check_estimator(Fine, {"gain": 0.0}, max_error_m=1e-12)
+    with pytest.raises(AssertionError, match=r"0.0005 m from the truth, more than max_error_m = 0.0001"):
+        check_estimator(Fine, max_error_m=1e-4)
+    with pytest.raises(AssertionError, match="cannot be built.*unknown key"):
+        check_estimator(Fine, {"gian": 1.0})
+
+    class NeedsTracker(Fine):
+        """Needs the tracker."""
+        name = "needs-tracker"
+        requires = ("robot", "tracker")
+    with pytest.raises(AssertionError, match="requires stream.s. tracker, which the synthetic run does not have"):
+        check_estimator(NeedsTracker)
+
+    class Nan(Fine):
+        """Returns NaN."""
+        name = "nan"
+
+        def run(self, ctx):
+            est = super().run(ctx)
+            est.xyz[3, 1] = np.nan
+            return est
+    with pytest.raises(AssertionError, match=r"check_estimator\(.*Nan'\): .*not finite .* at row 3"):
+        check_estimator(Nan)
+
+    @dataclass(frozen=True)
+    class Undocumented:
+        gain: float = 0.5
+
+    class NoDoc(Fine):
+        """No doc on its option."""
+        name = "no-doc"
+        Config = Undocumented
+    with pytest.raises(AssertionError, match="config field 'gain' has no doc"):
+        check_estimator(NoDoc)
+    with pytest.raises(AssertionError, match="name 'Bad Name' must be lower-case letters and digits"):
+        check_estimator(type("Renamed", (Fine,), {"name": "Bad Name"}))
+    with pytest.raises(AssertionError, match="'version' must be a non-empty string"):
+        check_estimator(type("NoVersion", (Fine,), {"version": ""}))
+
+
+def test_load_registered_returns_the_class_or_says_why_not(plugin_dir, monkeypatch):
+    monkeypatch.setattr(est, "_installed_entry_points",
+                        lambda: [_ep("fixed", "lazy_plugin_ok:Fixed"), _ep("needsdep", "lazy_plugin_broken:X")])
+    assert load_registered("fixed").name == "fixed"
+    with pytest.raises(AssertionError, match="'needsdep' is registered but broken: cannot be imported"):
+        load_registered("needsdep")
+    with pytest.raises(AssertionError, match=r"no estimator 'nope' is registered \(installed: fixed, needsdep\)"):
+        load_registered("nope")
+
+
+# --- the entry-point group is read through fusionctl.registry only ---------------------------------
+
+def test_the_registry_and_the_campaign_read_the_group_through_fusionctl_registry(plugin_dir, monkeypatch):
+    seen = []
+
+    def fake(group):
+        seen.append(group)
+        return (_ep("fixed", "lazy_plugin_ok:Fixed"), _ep("twice", "lazy_plugin_ok:Fixed"),
+                _ep("twice", "lazy_plugin_broken:X"))
+
+    monkeypatch.setattr(entry_point_registry, "entry_points", fake)
+    reg = registry()
+    assert reg.names() == ["fixed", "twice"] and "lazy_plugin_ok" not in sys.modules   # still lazy
+    assert "registered twice" in reg.info("twice").error
+    assert campaign_plugins.plugin_names() == ["fixed", "twice"]
+    assert seen == ["fusionctl.estimators", "fusionctl.estimators"]
+
+
+def reads_entry_points(source: str) -> bool:
+    """Does ``source`` call importlib.metadata's entry_points (under any import form)?"""
+    tree = ast.parse(source)
+    functions, modules = set(), set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module == "importlib.metadata":
+            functions |= {a.asname or a.name for a in node.names if a.name == "entry_points"}
+        elif isinstance(node, ast.ImportFrom) and node.module == "importlib":
+            modules |= {a.asname or a.name for a in node.names if a.name == "metadata"}
+        elif isinstance(node, ast.Import):
+            modules |= {a.asname or a.name for a in node.names if a.name == "importlib.metadata"}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call):
+            f = node.func
+            if isinstance(f, ast.Name) and f.id in functions:
+                return True
+            if isinstance(f, ast.Attribute) and f.attr == "entry_points" and ast.unparse(f.value) in modules:
+                return True
+    return False
+
+
+def test_the_entry_point_check_sees_every_import_form():
+    assert reads_entry_points("from importlib.metadata import entry_points as e\ne(group='x')")
+    assert reads_entry_points("import importlib.metadata\nimportlib.metadata.entry_points()")
+    assert reads_entry_points("from importlib import metadata as md\nmd.entry_points()")
+    assert not reads_entry_points("from fusionctl import registry\nregistry.entry_points('x')")
+
+
+def test_no_module_but_fusionctl_registry_reads_entry_points():
+    root = Path(fusionctl.__file__).parent
+    readers = [p.relative_to(root).as_posix() for p in sorted(root.rglob("*.py"))
+               if reads_entry_points(p.read_text(encoding="utf-8"))]
+    assert readers == ["registry.py"], readers
