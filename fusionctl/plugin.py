@@ -46,6 +46,7 @@ import numpy as np
 import polars as pl
 
 from fusionctl.core.kinematics import RobotKinematics
+from fusionctl.config import setting
 from fusionctl.core.robot import N_JOINTS, Calibration, RobotSpec, Tool
 from fusionctl.errors import ConfigError, EstimatorError, nearest
 from fusionctl.rundir import RunInfo
@@ -73,11 +74,14 @@ _COV_INDEX = (("cov_xx", 0, 0), ("cov_xy", 0, 1), ("cov_xz", 0, 2),
 _DIAG_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 
 
-def param(default: Any, *, unit: str = "", doc: str = "") -> Any:
-    """A config field with a default, a unit and a one-line doc (shown by ``fusionctl plugins``)."""
+def param(default: Any, *, unit: str = "", doc: str = "", gt: float | None = None, ge: float | None = None,
+          lt: float | None = None, le: float | None = None, choices: tuple[Any, ...] | None = None) -> Any:
+    """A config field with a default, a unit and a one-line doc (shown by ``fusionctl plugins``),
+    and optional constraints that the config loader checks, naming the key: bounds ``gt``,
+    ``ge``, ``lt``, ``le`` of a number and ``choices`` (fusionctl.config.setting)."""
     if isinstance(default, (list, dict, set)):
         raise TypeError("config defaults must be immutable: use a tuple")
-    return field(default=default, metadata={"unit": unit, "doc": doc})
+    return setting(default, unit=unit, doc=doc, gt=gt, ge=ge, lt=lt, le=le, choices=choices)
 
 
 # --- what an estimator sees ---------------------------------------------------------------

@@ -16,7 +16,8 @@ from tests.support import REPO
 # A module may import modules of its own layer or of a lower one (docs/architecture.md).
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("fusionctl", "fusionctl.errors", "fusionctl.jsonsafe", "fusionctl.progress", "fusionctl.core"),
-    ("fusionctl.config", "fusionctl.registry", "fusionctl.io", "fusionctl.robots", "fusionctl.rundir"),
+    ("fusionctl.config", "fusionctl.registry", "fusionctl.io", "fusionctl.robots", "fusionctl.rundir",
+     "fusionctl.runinputs"),
     ("fusionctl.plugin", "fusionctl.estimators", "fusionctl.sim"),
     ("fusionctl_estimators", "fusionctl.testing", "fusionctl.plugin_scaffold"),
     ("fusionctl.stages", "fusionctl.report"),
