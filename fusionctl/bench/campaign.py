@@ -24,8 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from fusionctl.campaign import run_campaign
-from fusionctl.pipeline import load_pipeline
+from fusionctl.campaign.pipeline import load_pipeline
+from fusionctl.campaign.runner import run_campaign
 
 
 def _busy(n: int) -> int:

@@ -58,7 +58,7 @@ def run(quick: bool = False) -> dict:
     """Simulate, ingest, calibrate and score; returns per-path RMSE tables (um) and the verdicts."""
     from fusionctl.config import build_config, load_toml
     from fusionctl.estimators import registry
-    from fusionctl.pipeline import pipelines_dir
+    from fusionctl.campaign.pipeline import pipelines_dir
     from fusionctl.sim import parse_simulate, simulate_campaign
     from fusionctl.stages.calibrate import calibrate_runs
     from fusionctl.stages.ingest import ingest_run

@@ -58,7 +58,7 @@ name = "ekf"
 
 _CAMPAIGN_CHILD = """
 import json, resource, time
-from fusionctl.campaign import run_campaign
+from fusionctl.campaign.runner import run_campaign
 t0 = time.perf_counter()
 s = run_campaign({pipe!r}, {root!r}, jobs=2)
 wall = time.perf_counter() - t0

@@ -6,7 +6,9 @@ stage whose manifest matches its inputs, config and the fusionctl version, and r
 rest on local worker processes or a Dask cluster. See docs/campaign.md.
 """
 
-from fusionctl.campaign.runner import Summary, run_campaign
+# Re-exports only: no module of the package imports the package itself (no import cycle).
+from fusionctl.campaign.runner import run_campaign
+from fusionctl.campaign.summary import Summary
 from fusionctl.campaign.tasks import StageFunctions, default_stages
 
 __all__ = ["StageFunctions", "Summary", "default_stages", "run_campaign"]

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fusionctl.campaign import cache
+import fusionctl.campaign.cache as cache
 from fusionctl.errors import ConfigError, FusionError
 from fusionctl.io.atomic import atomic_path, write_text
 
@@ -169,3 +169,9 @@ def sync_copy(src: Path, copy: Path, info: Any) -> list[str]:
             p.unlink()
     write_text(record_path(copy), json.dumps(final, indent=1) + "\n")
     return todo
+
+
+def copy_message(name: str, src: Path | str, copy: Path | str, n: int) -> str:
+    """One line saying that (and where) input files of a run outside the root were copied in."""
+    return (f"run '{name}' lies outside --root: {n} input file(s) copied from {src} to {copy}, "
+            "where it is processed; the source folder is only read")

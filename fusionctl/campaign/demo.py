@@ -6,10 +6,12 @@ import json
 from pathlib import Path
 from typing import Any
 
-from fusionctl.campaign import cache
-from fusionctl.campaign.runner import MARKER, Summary, run_campaign
+import fusionctl.campaign.cache as cache
+from fusionctl.campaign.pipeline import pipelines_dir
+from fusionctl.campaign.root import MARKER
+from fusionctl.campaign.runner import run_campaign
+from fusionctl.campaign.summary import Summary
 from fusionctl.errors import OutputExistsError
-from fusionctl.pipeline import pipelines_dir
 
 DEMO = "demo"
 

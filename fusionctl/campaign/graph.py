@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fusionctl.campaign import cache
+import fusionctl.campaign.cache as cache
 from fusionctl.campaign.tasks import Task, TaskResult
 from fusionctl.config import config_hash as _config_hash
 

@@ -1,5 +1,9 @@
 """The real stages as the campaign calls them: keyword arguments in, a small JSON-able dict out.
 
+This module is the campaign layer's one door to ``fusionctl.stages``: the graph's stage
+adapters, and the few stage look-ups planning and the summary need (``calibrate_option_names``,
+``evidence``, ``report_sweep``).
+
 Each adapter imports its stage module inside the call (workers import only what they
 run) and returns ``{"outputs": [...]}`` when the stage writes files the graph could not
 name in advance. Errors are the stages' own FusionErrors.
@@ -10,6 +14,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 from typing import Any
+
+from fusionctl.errors import FusionError
 
 
 def simulate(*, doc: dict[str, Any], pipeline_file: str, root: str, run: str) -> dict[str, Any]:
@@ -23,7 +29,8 @@ def simulate(*, doc: dict[str, Any], pipeline_file: str, root: str, run: str) ->
     import shutil
     import tempfile
 
-    from fusionctl.sim import parse_simulate, simulate_campaign
+    from fusionctl.sim.campaign import simulate_campaign
+    from fusionctl.sim.spec import parse_simulate
 
     spec = parse_simulate(doc, file=pipeline_file)
     root_p = Path(root)
@@ -126,3 +133,32 @@ def report_campaign(*, root: str) -> dict[str, Any]:
 
     # Run reports are stages of their own in the campaign graph.
     return {"file": str(_report_campaign(root, runs="none"))}
+
+
+def report_sweep(*, root: str | Path) -> Path:
+    """Render the sweep report of the sweep folder ``root``; returns its index.html."""
+    from fusionctl.stages.report import report_sweep as _report_sweep
+
+    return _report_sweep(Path(root))
+
+
+def evidence(root: str | Path) -> dict[str, Any] | None:
+    """The fusion's marginal gain, the calibration's gain and the paper's metrics of the runs
+    scored so far under the campaign ``root`` (None before any run is scored)."""
+    from fusionctl.stages.report import campaign_evidence, load_campaign
+
+    try:
+        camp = load_campaign(Path(root))
+    except FusionError:
+        return None
+    return campaign_evidence(camp) if camp.scored else None
+
+
+def calibrate_option_names() -> list[str]:
+    """The keyword options ``[calibrate] options`` may set (those of the calibrate stage, but the robot)."""
+    import inspect
+
+    from fusionctl.stages.calibrate import calibrate_runs
+
+    params = inspect.signature(calibrate_runs).parameters
+    return [n for n, p in params.items() if p.kind is p.KEYWORD_ONLY and n not in ("robot",)]

@@ -18,7 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fusionctl.campaign import cache
+import fusionctl.campaign.cache as cache
+import fusionctl.campaign.stages as stage_functions
 from fusionctl.errors import FusionError, storage_error
 
 
@@ -37,9 +38,8 @@ class StageFunctions:
 
 
 def default_stages() -> StageFunctions:
-    """The real stages (fusionctl.stages.*), imported lazily inside each call."""
-    from fusionctl.campaign import stages as s
-
+    """The real stages (fusionctl.stages.*, each imported inside its call: fusionctl.campaign.stages)."""
+    s = stage_functions
     return StageFunctions(simulate=s.simulate, ingest=s.ingest, calibrate=s.calibrate, estimate=s.estimate,
                           registration=s.registration, evaluate=s.evaluate, report_run=s.report_run,
                           report_campaign=s.report_campaign)

@@ -17,7 +17,7 @@ class CampaignFailed(FusionError):
 def print_summary(summary, *, as_json: bool, copies_noted: bool = False) -> None:
     """The summary on stdout (text or JSON); each failure, and each run copied into the root
     (unless the progress display said so already), on stderr, one line each."""
-    from fusionctl.campaign.runner import copy_message
+    from fusionctl.campaign.copyin import copy_message
 
     for name, r in summary.runs.items():
         if not copies_noted and r.get("source") and r.get("copied_files"):

@@ -28,12 +28,16 @@ import polars as pl
 import tomli_w
 from scipy.spatial.transform import Rotation
 
+import fusionctl.sim.controller as controller
+import fusionctl.sim.dynamics as dynamics
+import fusionctl.sim.heldout as heldout
+import fusionctl.sim.sensors as sensors
+import fusionctl.sim.writers as writers
 from fusionctl import __version__
 from fusionctl.errors import ConfigError, OutputExistsError
 from fusionctl.io.atomic import atomic_dir, write_text
 from fusionctl.io.parquet import write_table
 from fusionctl.rundir import TRUTH_DIR, write_run_toml
-from fusionctl.sim import controller, dynamics, heldout, sensors, writers
 from fusionctl.sim.spec import RunSpec, SimulateSpec, load_simulate_spec, parse_simulate
 from fusionctl.sim.truth import World, build_world
 

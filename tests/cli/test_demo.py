@@ -11,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from fusionctl.cli import cli
-from fusionctl.pipeline import load_pipeline
+from fusionctl.campaign.pipeline import load_pipeline
 from fusionctl.rundir import RunDir
 
 pytestmark = pytest.mark.slow          # the real stages end to end

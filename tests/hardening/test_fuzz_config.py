@@ -2,7 +2,7 @@
 result or a FusionError (a ConfigError, exit 2) naming where, never another exception or a hang.
 
 Parsers: fusionctl.config.load_toml / build_config / parse_set_pairs, fusionctl.rundir.read_run_toml,
-fusionctl.robots.load_robot / load_tool / load_calibration, fusionctl.pipeline.load_pipeline,
+fusionctl.robots.load_robot / load_tool / load_calibration, fusionctl.campaign.pipeline.load_pipeline,
 fusionctl.sim.spec.parse_simulate / apply_overrides, and the estimator config merge of
 `fusionctl run --config/--set` (fusionctl.stages.run.merge_values). Inputs are mutations
 of the shipped files (tests/support/fuzz.py): text damage (cut, flipped bytes, lines dropped or
@@ -105,7 +105,7 @@ def _docs(seeds: dict[str, bytes]) -> dict[str, dict]:
 
 def test_the_seeds_are_valid():
     """Each seed parses cleanly, so that a failure below is the mutation's, not the seed's."""
-    from fusionctl.pipeline import load_pipeline
+    from fusionctl.campaign.pipeline import load_pipeline
     from fusionctl.rundir import read_run_toml
 
     for name, data in PIPELINES.items():
@@ -150,7 +150,7 @@ class _Every:
 
 
 def _config_classes() -> list[type]:
-    from fusionctl import pipeline
+    from fusionctl.campaign import pipeline
     from fusionctl.io import optical, rosbag, rtde, tracker, xsens
     from fusionctl.sim import spec
 
@@ -177,7 +177,7 @@ def test_build_config_never_crashes(cls, data):
 
 def test_build_config_refuses_a_list_for_a_table():
     """Found by fuzzing: `[ingest] formats = []` passed and broke the pipeline loader later."""
-    from fusionctl.pipeline import IngestSpec
+    from fusionctl.campaign.pipeline import IngestSpec
 
     with pytest.raises(ConfigError, match="expected a table"):
         build_config(IngestSpec, {"formats": []})
@@ -283,7 +283,7 @@ def test_load_calibration_never_crashes(case):
 @fuzz_settings(120)
 @given(_loader_case(PIPELINES))
 def test_load_pipeline_never_crashes(case):
-    from fusionctl.pipeline import load_pipeline
+    from fusionctl.campaign.pipeline import load_pipeline
 
     path = _write(case[1], case[0])
     pipe = only_fusion_errors(lambda: load_pipeline(path))

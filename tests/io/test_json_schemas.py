@@ -15,7 +15,7 @@ from tests.support.golden import CALIBRATION_RUN, SCORED_RUN
 from fusionctl.campaign import run_campaign
 from fusionctl.cli import cli
 from fusionctl.io import json_schemas
-from fusionctl.pipeline import load_pipeline
+from fusionctl.campaign.pipeline import load_pipeline
 
 OUTPUTS = ("campaign-summary", "metrics", "registration", "timing")
 

@@ -24,10 +24,10 @@ from tests.support.processes import child_env
 from fusionctl.campaign import run_campaign
 from fusionctl.campaign.cache import manifest_path
 from fusionctl.campaign.progress import Progress
-from fusionctl.campaign.runner import CampaignBusyError, lock_root
+from fusionctl.campaign.root import CampaignBusyError, lock_root
 from fusionctl.cli import cli
 from fusionctl.errors import OutputExistsError
-from fusionctl.pipeline import load_pipeline
+from fusionctl.campaign.pipeline import load_pipeline
 
 TESTS = Path(__file__).parents[1]
 N_RUN_STAGES = 1 + 1 + 5 + 1 + 1      # simulate, ingest, 5 estimators, evaluate, report per scored run
@@ -108,7 +108,7 @@ def test_edited_code_recomputes_edited_plugin_recomputes_its_estimates(tmp_path,
             ident["source_sha256"] = "0" * 64          # as if fusionctl_estimators/ekf.py was edited
         return ident
 
-    monkeypatch.setattr("fusionctl.campaign.runner.plugin_identity", edited)
+    monkeypatch.setattr("fusionctl.campaign.plan.plugin_identity", edited)
     s = campaign(tmp_path)
     new_calls = h.read_log(log)[n:]
     assert {c.split()[0] for c in new_calls} == {"estimate", "evaluate", "report", "campaign-report"}
@@ -265,7 +265,7 @@ import sys
 sys.path.insert(0, {repo!r})
 import tests.support.campaign as h
 from fusionctl.campaign import run_campaign
-from fusionctl.pipeline import load_pipeline
+from fusionctl.campaign.pipeline import load_pipeline
 if __name__ == "__main__":
     pipe = load_pipeline({pipeline!r}, check_estimators=False)
     s = run_campaign(pipe, {root!r}, jobs=2, stages=h.fake_stages())
@@ -359,7 +359,7 @@ def test_cli_json_summary_and_exit_status(tmp_path, log, monkeypatch):
     pipeline = h.write_pipeline(tmp_path)
     runner = CliRunner()
     # The shipped plugins do not know the fakes' config keys: check names only.
-    monkeypatch.setattr("fusionctl.pipeline._check_estimators", lambda pipe, text: None)
+    monkeypatch.setattr("fusionctl.campaign.pipeline._check_estimators", lambda pipe, text: None)
     res = runner.invoke(cli, ["campaign", str(pipeline), "--root", str(tmp_path / "root"), "--json", "-j", "1"])
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)

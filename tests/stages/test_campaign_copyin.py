@@ -38,7 +38,7 @@ def log(tmp_path, monkeypatch) -> Path:
     monkeypatch.setenv("FUSIONCTL_TEST_LOG", str(path))
     monkeypatch.setattr("fusionctl.campaign.runner.default_stages", h.fake_stages)
     # the shipped plugins do not know the fakes: names are checked, configs are not
-    monkeypatch.setattr("fusionctl.pipeline._check_estimators", lambda pipe, text: None)
+    monkeypatch.setattr("fusionctl.campaign.pipeline._check_estimators", lambda pipe, text: None)
     return path
 
 

@@ -110,7 +110,7 @@ def test_campaign_report_and_summary_show_the_gains_and_the_paper(tmp_path):
 
 
 def test_campaign_summary_json_carries_the_attribution_and_the_paper(tmp_path):
-    from fusionctl.campaign.runner import Summary, write_summary
+    from fusionctl.campaign.summary import Summary, write_summary
 
     write_synthetic_campaign(tmp_path, groups=(("triangle", 150.0),), reps=2)
     runs = {f"triangle-150-rep{r}": {"status": "ok", "dir": f"triangle-150-rep{r}", "stages": {}} for r in (1, 2)}
@@ -132,7 +132,7 @@ def test_campaign_summary_json_carries_the_attribution_and_the_paper(tmp_path):
 
 def test_ekf_paper_is_configured_as_the_paper_did():
     """Table 1's DH read from the controller, eq. 7's dynamics as the process model, no calibration."""
-    from fusionctl.pipeline import load_pipeline
+    from fusionctl.campaign.pipeline import load_pipeline
     from fusionctl.robots import load_robot
 
     pipe = load_pipeline("walderich2024")

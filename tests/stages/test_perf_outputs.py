@@ -13,7 +13,7 @@ import polars as pl
 import pyarrow.parquet as pq
 from PIL import Image
 
-from fusionctl.campaign.runner import Summary, disk_usage
+from fusionctl.campaign.summary import Summary, disk_usage
 from fusionctl.io.parquet import read_metadata, read_table, sink_table, write_table
 
 

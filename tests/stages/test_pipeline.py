@@ -9,7 +9,7 @@ from click.testing import CliRunner
 
 from fusionctl.cli import cli
 from fusionctl.errors import ConfigError
-from fusionctl.pipeline import (FIT, NONE, builtin_pipelines, load_pipeline, pipelines_dir,
+from fusionctl.campaign.pipeline import (FIT, NONE, builtin_pipelines, load_pipeline, pipelines_dir,
                                 resolve_pipeline)
 
 BASE = """\
@@ -168,7 +168,7 @@ def test_cli_reports_pipeline_errors_with_exit_2(tmp_path):
 
 
 def test_calibrate_options_checked_against_the_stage(tmp_path):
-    from fusionctl.pipeline import check_calibrate_options
+    from fusionctl.campaign.pipeline import check_calibrate_options
 
     p = write(tmp_path, BASE + "\n[calibrate]\noptions = { fit_complience = false }\n")
     pipe = load_pipeline(p)
@@ -182,6 +182,6 @@ def test_calibrate_options_checked_against_the_stage(tmp_path):
 
 def test_robot_names_match_the_robot_loader():
     from fusionctl import robots
-    from fusionctl.pipeline import robot_names
+    from fusionctl.campaign.pipeline import robot_names
 
     assert robot_names() == robots.robot_names() and "ur5e" in robot_names()

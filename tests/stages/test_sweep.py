@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 from fusionctl.cli import cli
 from fusionctl.errors import ConfigError
-from fusionctl.pipeline import load_pipeline, point_pipeline, sweep_points
+from fusionctl.campaign.pipeline import load_pipeline, point_pipeline, sweep_points
 from fusionctl.report import aggregate as agg_mod
 
 SIM = """\

@@ -11,12 +11,17 @@ and for an unknown key the nearest valid one. See docs/campaign.md for the forma
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import re
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
+from fusionctl import __version__
+from fusionctl.campaign.plugins import plugin_config_class, plugin_identity, plugin_names
+from fusionctl.campaign.stages import calibrate_option_names
 from fusionctl.config import build_config, load_toml
 from fusionctl.config import key_line as _line_of
 from fusionctl.errors import ConfigError, nearest
@@ -220,12 +225,7 @@ def check_calibrate_options(pipe: Pipeline) -> None:
     """``[calibrate] options`` against the keyword options of the calibrate stage."""
     if not pipe.calibrate.options:
         return
-    import inspect
-
-    from fusionctl.stages.calibrate import calibrate_runs
-
-    params = inspect.signature(calibrate_runs).parameters
-    valid = [n for n, p in params.items() if p.kind is p.KEYWORD_ONLY and n not in ("robot",)]
+    valid = calibrate_option_names()
     for key in pipe.calibrate.options:
         if key not in valid:
             hint = nearest(key, valid)
@@ -244,13 +244,6 @@ def check_simulate(pipe: Pipeline) -> None:
 
 def validation_key(pipe: Pipeline) -> str:
     """Changes when the pipeline file or an installed estimator it uses changes (to skip re-checks)."""
-    import hashlib
-    import json
-
-    from fusionctl.campaign.plugins import plugin_identity
-
-    from fusionctl import __version__
-
     plugins = [plugin_identity(n) for n in sorted({e.name for e in pipe.estimators})]
     return hashlib.sha256(json.dumps([_text(pipe), plugins, __version__], sort_keys=True).encode()).hexdigest()
 
@@ -542,8 +535,6 @@ def _check_simulate(doc: dict, file: Path, text: str) -> None:
 
 def _check_estimators(pipe: Pipeline, text: str) -> None:
     """Estimator names against the installed plugins; configs against their typed configs."""
-    from fusionctl.campaign.plugins import plugin_config_class, plugin_names
-
     names = plugin_names()
     for e in pipe.estimators:
         where = f"estimators[{e.index}]"
