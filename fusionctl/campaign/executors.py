@@ -1,8 +1,8 @@
 """Where tasks run: local worker processes, or a Dask distributed cluster.
 
-Both take the same picklable ``fusionctl.campaign.tasks.execute`` and ``Task``; the
-campaign's graph runner submits the tasks whose inputs are ready and waits for any
-to finish. Local workers are spawned (not forked: polars and Pinocchio hold threads)
+Both conform to :class:`Executor` and take the same picklable
+``fusionctl.campaign.tasks.execute`` and ``Task``; the campaign's graph runner submits
+the tasks whose inputs are ready and waits for any to finish. Local workers are spawned (not forked: polars and Pinocchio hold threads)
 and die with the campaign process (Linux ``PR_SET_PDEATHSIG``), so a killed campaign
 leaves no worker writing behind its back. Dask needs the campaign root on a file
 system the workers share.
@@ -17,12 +17,36 @@ import os
 import signal
 import sys
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 from fusionctl.campaign.tasks import Task, TaskResult, execute
 from fusionctl.errors import ConfigError, unknown_choice
 
 EXECUTORS = ("local", "dask")
+
+
+@runtime_checkable
+class Executor(Protocol):
+    """Where the graph runner's tasks run.
+
+    ``submit`` starts a task and returns a future (opaque to the runner); ``wait`` returns
+    the futures among ``futures`` that finished within ``timeout`` seconds (None: wait for
+    one), possibly none; ``result`` never raises: a lost worker is a failed ``TaskResult``.
+    ``capacity`` is how many tasks may run at once (the runner keeps no more in flight).
+    """
+
+    name: str
+
+    @property
+    def capacity(self) -> int: ...
+
+    def submit(self, task: Task) -> Any: ...
+
+    def wait(self, futures: Iterable[Any], timeout: float | None = None) -> set[Any]: ...
+
+    def result(self, future: Any, task: Task) -> TaskResult: ...
+
+    def close(self) -> None: ...
 
 
 def default_jobs() -> int:
@@ -158,7 +182,7 @@ class DaskExecutor:
         self.client.close()
 
 
-def make_executor(name: str, *, jobs: int | None = None, scheduler: str | None = None):
+def make_executor(name: str, *, jobs: int | None = None, scheduler: str | None = None) -> Executor:
     """``local`` (``jobs`` processes) or ``dask`` (the scheduler at ``scheduler``)."""
     if name == "local":
         if scheduler:

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import fusionctl.campaign.cache as cache
+from fusionctl.campaign.executors import Executor
 from fusionctl.campaign.tasks import Task, TaskResult
 from fusionctl.config import config_hash as _config_hash
 
@@ -59,7 +60,7 @@ class GraphError(Exception):
     """The graph is malformed (a dependency that is no node, or a cycle): a bug, not user input."""
 
 
-def run_graph(nodes: Iterable[Node], executor, *, version: str, force: bool = False,
+def run_graph(nodes: Iterable[Node], executor: Executor, *, version: str, force: bool = False,
               on_change: Callable[[Node, NodeState], None] | None = None,
               on_idle: Callable[[], None] | None = None, idle_s: float = 0.5) -> dict[str, NodeState]:
     """Run ``nodes`` (listed in a topological, priority order) and return every node's final state.
@@ -120,7 +121,7 @@ def run_graph(nodes: Iterable[Node], executor, *, version: str, force: bool = Fa
     return state
 
 
-def _schedule(node: Node, state: dict[str, NodeState], executor, running: dict, tasks: dict,
+def _schedule(node: Node, state: dict[str, NodeState], executor: Executor, running: dict, tasks: dict,
               finish, version: str, force: bool) -> None:
     hard_failed = [d for d in node.deps if d not in node.soft and state[d].status not in OK]
     if hard_failed:
