@@ -1,6 +1,7 @@
 """The stage graph and the loop that runs it incrementally on an executor.
 
-A node is one stage of one run (or of the campaign). When all its dependencies have
+A node is one stage of one run (or of the campaign); the order is the stdlib's
+``graphlib.TopologicalSorter``, ties broken by the list order. When all its dependencies have
 finished, the runner computes its key from the dependencies' keys, its config hash
 and the fusionctl version; a node whose manifest holds that key (and whose outputs
 are unchanged) is skipped without being submitted, anything else is submitted to the
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +69,7 @@ def run_graph(nodes: Iterable[Node], executor: Executor, *, version: str, force:
 
     ``on_change(node, state)`` is called on every state change; ``on_idle()`` every
     ``idle_s`` seconds while stages are running (e.g. to redraw a progress line).
+    Raises GraphError for a duplicate id, a dependency on no node, or a dependency cycle.
     """
     nodes = list(nodes)
     by_id = {n.id: n for n in nodes}
@@ -76,8 +79,16 @@ def run_graph(nodes: Iterable[Node], executor: Executor, *, version: str, force:
         for d in n.deps:
             if d not in by_id:
                 raise GraphError(f"node {n.id} depends on unknown node {d}")
+    sorter = TopologicalSorter({n.id: n.deps for n in nodes})
+    try:
+        sorter.prepare()
+    except CycleError as exc:
+        raise GraphError(f"no node can run: a dependency cycle among {', '.join(exc.args[1])}") from None
+    # The sorter says which nodes are ready; among them the list order is the priority, so
+    # the order stages are submitted in (and any output that could depend on it) is fixed.
+    priority = {n.id: i for i, n in enumerate(nodes)}
     state = {n.id: NodeState() for n in nodes}
-    waiting = [n.id for n in nodes]              # kept in priority order
+    ready: list[str] = []
     running: dict[Any, Node] = {}
     tasks: dict[str, Task] = {}
     # One task in flight per worker: a stage that becomes ready is submitted in priority
@@ -88,36 +99,45 @@ def run_graph(nodes: Iterable[Node], executor: Executor, *, version: str, force:
         st = state[node.id]
         for k, v in kw.items():
             setattr(st, k, v)
+        if st.status in FINISHED:
+            sorter.done(node.id)
         if on_change is not None:
             on_change(node, st)
 
-    while waiting or running:
+    def collect_ready() -> None:
+        ready.extend(sorter.get_ready())
+        ready.sort(key=priority.__getitem__)
+
+    while sorter.is_active():
+        # Passes over the list in priority order: a node made ready by one scheduled in this
+        # pass (skipped or blocked at once) is taken in this pass if it comes later in the
+        # list, else in the next (a leave-one-out evaluation waits for a later run's ingest).
         progressed = True
         while progressed:
             progressed = False
-            for nid in list(waiting):
-                node = by_id[nid]
-                if any(state[d].status not in FINISHED for d in node.deps):
-                    continue
-                if len(running) >= limit:
+            position = -1
+            while len(running) < limit:
+                collect_ready()
+                later = [nid for nid in ready if priority[nid] > position]
+                if not later:
                     break
-                waiting.remove(nid)
+                ready.remove(later[0])
+                position = priority[later[0]]
                 progressed = True
-                _schedule(node, state, executor, running, tasks, finish, version, force)
-        if running:
-            done = executor.wait(running.keys(), timeout=idle_s if on_idle is not None else None)
-            if not done and on_idle is not None:
-                on_idle()
-            for fut in done:
-                node = running.pop(fut)
-                res: TaskResult = executor.result(fut, tasks.pop(node.id))
-                if res.status == "computed":
-                    finish(node, status="computed", elapsed_s=res.elapsed_s, result=res.result)
-                else:
-                    finish(node, status="failed", key=None, error=res.error, traceback=res.traceback,
-                           elapsed_s=res.elapsed_s)
-        elif waiting:
-            raise GraphError(f"no node can run: a dependency cycle among {', '.join(waiting)}")
+                _schedule(by_id[later[0]], state, executor, running, tasks, finish, version, force)
+        if not running:
+            continue
+        done = executor.wait(running.keys(), timeout=idle_s if on_idle is not None else None)
+        if not done and on_idle is not None:
+            on_idle()
+        for fut in done:
+            node = running.pop(fut)
+            res: TaskResult = executor.result(fut, tasks.pop(node.id))
+            if res.status == "computed":
+                finish(node, status="computed", elapsed_s=res.elapsed_s, result=res.result)
+            else:
+                finish(node, status="failed", key=None, error=res.error, traceback=res.traceback,
+                       elapsed_s=res.elapsed_s)
     return state
 
 

@@ -124,3 +124,22 @@ def test_graph_refuses_unknown_dependencies_and_cycles(tmp_path):
     b = Node(id="b", stage="b", base=tmp_path, func=write_file, config={}, deps=("a",))
     with pytest.raises(GraphError, match="cycle"):
         run_graph([a, b], InProcess(), version="v")
+
+
+def test_graph_order_is_the_list_order_pass_by_pass(tmp_path):
+    """Ready stages go in list order; one freed by a stage skipped in the same pass waits for
+    the next pass when it comes earlier in the list (the order the determinism tests rely on)."""
+    def node(nid, deps=()):
+        return Node(id=nid, stage=nid, base=tmp_path, func=write_file, config={}, deps=deps,
+                    kwargs={"path": str(tmp_path / f"{nid}.txt"), "text": nid}, outputs=(f"{nid}.txt",))
+
+    nodes = [node("a1"), node("ev1", ("a1", "a2")), node("a2"), node("est2", ("a2",))]
+
+    def order():
+        seen: list[str] = []
+        run_graph(nodes, InProcess(), version="v",
+                  on_change=lambda n, st: seen.append(n.id) if st.status in ("computed", "skipped") else None)
+        return seen
+
+    assert order() == ["a1", "a2", "ev1", "est2"]       # computed: one at a time, each pass from the top
+    assert order() == ["a1", "a2", "est2", "ev1"]       # skipped: est2 in a2's pass, ev1 in the next
