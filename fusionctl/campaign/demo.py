@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
 
 import fusionctl.campaign.cache as cache
 from fusionctl.campaign.pipeline import pipelines_dir
@@ -12,6 +11,7 @@ from fusionctl.campaign.root import MARKER
 from fusionctl.campaign.runner import run_campaign
 from fusionctl.campaign.summary import Summary
 from fusionctl.errors import OutputExistsError
+from fusionctl.progress import Progress
 
 DEMO = "demo"
 
@@ -21,10 +21,11 @@ def demo_pipeline() -> Path:
     return pipelines_dir() / f"{DEMO}.toml"
 
 
-def run_demo(out: str | Path, *, jobs: int | None = None, progress: Any = None) -> Summary:
+def run_demo(out: str | Path, *, jobs: int | None = None, progress: Progress | None = None) -> Summary:
     """Simulate and process the demo campaign in ``out``; refuses a folder that is not a demo's.
 
-    A folder holding an earlier demo is reused: only what changed is recomputed.
+    A folder holding an earlier demo is reused: only what changed is recomputed. ``progress``
+    gets the campaign's events (``run_campaign``).
     """
     out = Path(out).resolve()
     if out.exists() and not out.is_dir():

@@ -13,7 +13,6 @@ import contextlib
 import json
 import time
 from pathlib import Path
-from typing import Any
 
 import fusionctl.campaign.cache as cache
 import fusionctl.campaign.copyin as copyin
@@ -24,7 +23,7 @@ from fusionctl.campaign.executors import make_executor
 from fusionctl.campaign.graph import NodeState, run_graph
 from fusionctl.campaign.pipeline import (Pipeline, check_calibrate_options, check_estimators, check_simulate,
                                          load_pipeline, point_pipeline, sweep_points, validation_key)
-from fusionctl.campaign.plan import plan_graph
+from fusionctl.campaign.plan import CAMPAIGN, plan_graph
 from fusionctl.campaign.root import (MARKER, SWEEP, check_outputs, check_root, clean_state_temporaries, lock_root,
                                      prune_estimates, read_marker, write_campaign_json)
 from fusionctl.campaign.summary import Summary, build_summary, write_summary
@@ -33,6 +32,7 @@ from fusionctl.config import config_hash
 from fusionctl.errors import FusionError
 from fusionctl.io.atomic import RUN_LOCK, clean_temporaries, dir_lock, write_text
 from fusionctl.jsonsafe import json_safe
+from fusionctl.progress import Progress, emit
 from fusionctl.report.aggregate import file_slug
 from fusionctl.rundir import read_run_toml
 
@@ -43,14 +43,14 @@ class _RunBusy(Exception):
 
 def run_campaign(pipeline: str | Path | Pipeline, root: str | Path, *, jobs: int | None = None,
                  executor: str = "local", scheduler: str | None = None, force: bool = False,
-                 progress: Any = None, stages: StageFunctions | None = None) -> Summary:
+                 progress: Progress | None = None, stages: StageFunctions | None = None) -> Summary:
     """Run every stage of ``pipeline`` over its runs under ``root``; stages already up to date are skipped.
 
     ``jobs`` local worker processes (default: the machine's cores), or ``executor="dask"``
     with ``scheduler`` an address of a running Dask scheduler. ``force`` recomputes every
-    stage but the simulation (remade only when its spec changes). ``progress`` (e.g.
-    ``fusionctl.campaign.progress.Progress``) gets ``start(phase, nodes)`` and
-    ``update(phase, node, state)`` on every change of a stage's state.
+    stage but the simulation (remade only when its spec changes). ``progress`` gets the
+    campaign's events (``fusionctl.progress``: a "pending" state per planned stage, "start",
+    a "state" at every change of a stage's state, "tick" while waiting) and the copy-in notes.
     Raises ConfigError for a bad pipeline/root/options; stage failures are in the Summary.
     """
     t0 = time.perf_counter()
@@ -121,13 +121,14 @@ def run_campaign(pipeline: str | Path | Pipeline, root: str | Path, *, jobs: int
 
             def on_change(node, st):
                 live[node.id] = st
-                if progress is not None:
-                    progress.update(pipe.name, node, st)
+                emit(progress, node.stage, "state", item=node.run or "", status=st.status, seconds=st.elapsed_s)
 
-            if progress is not None:
-                progress.start(pipe.name, plan)
+            for n in plan:
+                emit(progress, n.stage, "state", item=n.run or "", status="pending")
+            emit(progress, CAMPAIGN, "start", total=len(plan), message=pipe.name)
+            on_idle = (lambda: emit(progress, CAMPAIGN, "tick")) if progress is not None else None
             states = run_graph(plan, exe, version=cache.code_version(), force=force, on_change=on_change,
-                               on_idle=getattr(progress, "tick", None))
+                               on_idle=on_idle)
             summary = build_summary(pipe, root, plan, states, runs, t0, exe.name)
             write_summary(root, summary)
             return summary
@@ -135,9 +136,9 @@ def run_campaign(pipeline: str | Path | Pipeline, root: str | Path, *, jobs: int
         exe.close()
 
 
-def copy_in(runs: list[RunPlan], progress: Any = None) -> None:
-    """Make or update the copies of the runs that lie outside the root (``RunPlan.source``)."""
-    note = getattr(progress, "note", None)
+def copy_in(runs: list[RunPlan], progress: Progress | None = None) -> None:
+    """Make or update the copies of the runs that lie outside the root (``RunPlan.source``);
+    ``progress`` gets a "copy-in" note per run whose files were copied."""
     for r in runs:
         if r.source is None:
             continue
@@ -145,8 +146,9 @@ def copy_in(runs: list[RunPlan], progress: Any = None) -> None:
         with contextlib.suppress(FusionError):   # an unreadable run.toml is copied as it is: ingest reports it
             info = read_run_toml(r.source.dir)
         r.copied = copyin.sync_copy(r.source.dir, r.dir, info)
-        if r.copied and note is not None:
-            note(copyin.copy_message(r.name, r.source.dir, r.dir, len(r.copied)))
+        if r.copied:
+            emit(progress, "copy-in", "note", item=r.name,
+                 message=copyin.copy_message(r.name, r.source.dir, r.dir, len(r.copied)))
 
 
 def run_sweep(pipe: Pipeline, root: Path, *, t0: float, **kw) -> Summary:

@@ -7,6 +7,7 @@ import json
 import click
 
 from fusionctl.cli._common import jobs_option
+from fusionctl.cli._progress import campaign_progress
 from fusionctl.errors import FusionError
 
 
@@ -67,21 +68,19 @@ def command(ctx: click.Context, pipeline: str, root: str, jobs: int | None, exec
       fusionctl campaign pipelines/demo.toml --root my-campaign
       fusionctl campaign lab.toml --root /data/c1 --executor dask --scheduler tcp://10.0.0.5:8786
     """
-    from fusionctl.campaign import run_campaign
-    from fusionctl.campaign.progress import Progress
+    from fusionctl.campaign.runner import run_campaign
 
     debug = bool(ctx.obj and ctx.obj.get("debug"))
-    progress = Progress.for_stderr()
+    progress = campaign_progress()
     try:
         summary = run_campaign(pipeline, root, jobs=jobs, executor=executor, scheduler=scheduler,
                                force=force, progress=progress)
     finally:
-        if progress is not None:
-            progress.close()
+        progress.close()
     if debug:
         for node_id, tb in summary.tracebacks.items():
             click.echo(f"--- {node_id}\n{tb}", err=True)
-    print_summary(summary, as_json=as_json, copies_noted=progress is not None)
+    print_summary(summary, as_json=as_json, copies_noted=True)
     if not summary.ok:
         raise CampaignFailed(f"{len(summary.failed)} stage(s) failed; see {summary.root / 'campaign-summary.json'}")
 

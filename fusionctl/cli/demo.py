@@ -5,6 +5,7 @@ from __future__ import annotations
 import click
 
 from fusionctl.cli._common import jobs_option
+from fusionctl.cli._progress import campaign_progress
 from fusionctl.cli.campaign import CampaignFailed, print_summary
 
 
@@ -27,16 +28,14 @@ def command(out: str, jobs: int | None, as_json: bool) -> None:
       fusionctl demo --out /tmp/demo -j 2 2> progress.log
     """
     from fusionctl.campaign.demo import run_demo
-    from fusionctl.campaign.progress import Progress
     from fusionctl.errors import FusionError
     from fusionctl.report.compare import headline_lines
 
-    progress = Progress.for_stderr()
+    progress = campaign_progress()
     try:
         summary = run_demo(out, jobs=jobs, progress=progress)
     finally:
-        if progress is not None:
-            progress.close()
+        progress.close()
     if as_json:
         print_summary(summary, as_json=True)
     else:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-from fusionctl.campaign.progress import stage_line
+from fusionctl.cli._progress import stage_line
 from fusionctl.cli._common import jobs_option, map_runs, run_dirs_argument
 from fusionctl.core.registration import LOSSES
 from fusionctl.errors import FusionError

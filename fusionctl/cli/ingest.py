@@ -10,8 +10,8 @@ from pathlib import Path
 
 import click
 
-from fusionctl.campaign.progress import stage_line
 from fusionctl.cli._common import jobs_option, map_runs, resolve_jobs, run_dirs_argument
+from fusionctl.cli._progress import run_notes, stage_line
 from fusionctl.errors import ConfigError, FusionError
 from fusionctl.stages.ingest import DEFAULT_RATES, IngestResult, ingest_run
 
@@ -94,7 +94,7 @@ def _outcomes(run_dirs, fn, jobs: int | None):
     if resolve_jobs(jobs) <= 1 or len(run_dirs) <= 1:
         tty = sys.stderr.isatty()
         for run in run_dirs:
-            progress = (lambda msg, run=run: click.echo(f"  {Path(run).name}: {msg}", err=True)) if tty else None
+            progress = run_notes(run) if tty else None
             t0 = time.perf_counter()
             try:
                 result = fn(run, progress)

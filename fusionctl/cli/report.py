@@ -9,6 +9,7 @@ import json
 import click
 
 from fusionctl.cli._common import jobs_option, json_option, resolve_jobs
+from fusionctl.cli._progress import report_progress
 
 
 @click.command("report")
@@ -31,7 +32,7 @@ def command(paths: tuple[Path, ...], runs: str, jobs: int | None, as_json: bool)
       fusionctl report my-campaign --runs all -j 2
     """
     from fusionctl.errors import ConfigError, FusionError, ReportError
-    from fusionctl.stages.report import report, stderr_progress
+    from fusionctl.stages.report import report
 
     folders = [p for p in paths if p.is_dir()]
     for p in paths:
@@ -43,7 +44,7 @@ def command(paths: tuple[Path, ...], runs: str, jobs: int | None, as_json: bool)
     pages, failed = [], []
     for folder in folders:
         try:
-            page = report(folder, runs=runs, jobs=resolve_jobs(jobs), progress=stderr_progress() or _log_line)
+            page = report(folder, runs=runs, jobs=resolve_jobs(jobs), progress=report_progress())
         except FusionError as exc:
             if len(folders) == 1:
                 raise
@@ -60,8 +61,3 @@ def command(paths: tuple[Path, ...], runs: str, jobs: int | None, as_json: bool)
     if failures:
         cls = ConfigError if any(f.exit_code == 2 for f in failures) else ReportError
         raise cls(f"{len(failures)} of {len(folders)} reports failed (see above)")
-
-
-def _log_line(k: int, n: int, name: str) -> None:
-    """Progress of a campaign's run reports when stderr is not a terminal: one line each."""
-    click.echo(f"report {name} ({k}/{n})", err=True)

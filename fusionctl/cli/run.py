@@ -75,7 +75,7 @@ def command(run_dirs, names, set_pairs, config_file, labels, calibration, robot,
             if tty:
                 click.echo(f"  {out.job.label}: {out.seconds:.2f} s", err=True)
             elif not as_json:                   # piped: one log line per finished stage
-                from fusionctl.campaign.progress import stage_line
+                from fusionctl.cli._progress import stage_line
 
                 click.echo(stage_line("computed", f"estimate-{out.job.label}", out.run.name, out.seconds), err=True)
         elif len(run_dirs) * len(jobs) > 1:      # a single failure is printed once, by the CLI

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from pathlib import Path
 
 import click
 
 from fusionctl.cli._common import jobs_option, json_option, resolve_jobs
+from fusionctl.cli._progress import simulate_progress
 from fusionctl.core.paths import PATH_NAMES
 
 
@@ -40,7 +40,8 @@ def command(pipeline, out, path, feed, reps, robot, seed, only, sets, overwrite,
     """
     from fusionctl.config import load_toml, parse_set_pairs
     from fusionctl.errors import ConfigError
-    from fusionctl.sim import parse_simulate, simulate_campaign
+    from fusionctl.sim.campaign import simulate_campaign
+    from fusionctl.sim.spec import parse_simulate
     from fusionctl.sim.spec import apply_overrides, single_path_spec
 
     overrides = parse_set_pairs(sets)
@@ -62,13 +63,8 @@ def command(pipeline, out, path, feed, reps, robot, seed, only, sets, overwrite,
         spec = single_path_spec(path, feed, 1 if reps is None else reps, seed=0 if seed is None else seed,
                                 robot=robot or "ur5e", overrides=doc.get("simulate"))
 
-    t0 = time.perf_counter()
-
-    def report(name: str, done: int, total: int) -> None:   # one line per run, piped or not
-        click.echo(f"simulated {name} ({done}/{total}, {time.perf_counter() - t0:.1f} s)", err=True)
-
     runs = simulate_campaign(spec, out, seed=seed if pipeline is not None else None, only=only,
-                             overwrite=overwrite, jobs=resolve_jobs(jobs), progress=report)
+                             overwrite=overwrite, jobs=resolve_jobs(jobs), progress=simulate_progress())
     if as_json:
         click.echo(json.dumps({"out": str(out), "runs": [str(r) for r in runs]}, indent=2))
         return

@@ -16,7 +16,6 @@ import fnmatch
 import hashlib
 import json
 import time
-from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +36,7 @@ from fusionctl import __version__
 from fusionctl.errors import ConfigError, OutputExistsError
 from fusionctl.io.atomic import atomic_dir, write_text
 from fusionctl.io.parquet import write_table
+from fusionctl.progress import Progress, emit
 from fusionctl.rundir import TRUTH_DIR, write_run_toml
 from fusionctl.sim.spec import RunSpec, SimulateSpec, load_simulate_spec, parse_simulate
 from fusionctl.sim.truth import World, build_world
@@ -380,14 +380,14 @@ def _worker(args: tuple[SimulateSpec, RunSpec, str]) -> tuple[str, dict[str, flo
 def simulate_campaign(spec: SimulateSpec | str | Path, out_dir: str | Path, *, seed: int | None = None,
                       only: str | None = None, overwrite: bool = False, jobs: int = 1,
                       timings: dict[str, dict[str, float]] | None = None,
-                      progress: Callable[[str, int, int], None] | None = None) -> list[Path]:
+                      progress: Progress | None = None) -> list[Path]:
     """Simulate the runs of ``spec`` (a SimulateSpec or a pipeline file) into ``out_dir``.
 
     ``seed`` overrides the spec's seed; ``only`` is a glob on run names; an existing
     ``out_dir`` is refused unless ``overwrite`` (and then only if it is a simulate output,
     i.e. holds campaign.json). ``jobs`` > 1 simulates runs in parallel processes (same bytes).
     Returns the run folders. ``timings`` (optional) receives seconds per stage per run;
-    ``progress(name, done, total)`` is called as each run is finished.
+    ``progress`` gets a "simulate" step (the run, done of total) as each run is finished.
     """
     if not isinstance(spec, SimulateSpec):
         spec = load_simulate_spec(spec)
@@ -415,8 +415,7 @@ def simulate_campaign(spec: SimulateSpec | str | Path, out_dir: str | Path, *, s
         if jobs == 1 or len(runs) == 1:
             for r in runs:
                 results[r.name] = simulate_run(spec, world, r, tmp / r.name).as_dict()
-                if progress is not None:
-                    progress(r.name, len(results), len(runs))
+                emit(progress, "simulate", done=len(results), total=len(runs), item=r.name)
         else:
             import multiprocessing as mp
 
@@ -426,8 +425,7 @@ def simulate_campaign(spec: SimulateSpec | str | Path, out_dir: str | Path, *, s
                 for fut in as_completed(futures):
                     name, tm = fut.result()
                     results[name] = tm
-                    if progress is not None:
-                        progress(name, len(results), len(runs))
+                    emit(progress, "simulate", done=len(results), total=len(runs), item=name)
         entries = [{"name": r.name, "path": r.path, "feed_mm_s": r.feed_mm_s, "repetition": r.repetition,
                     "seed": spec.seed, "run_seed": run_seed(spec.seed, r.name)} for r in runs]
         doc = {"fusionctl_version": __version__, "name": spec.name, "robot": spec.robot, "tool": spec.tool,

@@ -40,6 +40,7 @@ from fusionctl.io.outputs import check_output
 from fusionctl.io.parquet import read_metadata, read_table, sink_table, write_batches, write_table
 from fusionctl.io.stream import Stream
 from fusionctl.io.text import sha256_of
+from fusionctl.progress import Progress, say_to
 from fusionctl.rundir import DEFAULT_TOOL, DEVICE_NAMES, RunDir, RunInfo, read_run_toml
 
 DEFAULT_RATES = (100.0, 490.0, 500.0)
@@ -198,14 +199,14 @@ def _discover(info: RunInfo, formats: dict[str, str], *, named: list[DevicePlan]
 
 def ingest_run(run_dir: str | Path, *, formats: dict[str, str] | None = None,
                rates: tuple[float, ...] | list[float] = DEFAULT_RATES,
-               progress: Callable[[str], None] | None = None, check_only: bool = False,
+               progress: Progress | None = None, check_only: bool = False,
                accept_low_confidence: tuple[str, ...] = ()) -> IngestResult:
     """Read every device of the run, write streams/, aligned/ and timing.json atomically.
-    ``progress`` receives a short line as each step starts. ``check_only``: read and check
+    ``progress`` gets an "ingest" note as each step starts. ``check_only``: read and check
     every file (a robot log is not needed) and write nothing; the result has the reports.
     ``accept_low_confidence``: streams whose clock offset is applied even below [timing]
     min_match or min_confidence (otherwise refused: left out of aligned/, with a warning)."""
-    say = progress or (lambda msg: None)
+    say = say_to(progress, "ingest")
     rd = RunDir(run_dir)
     info = read_run_toml(rd.root)
     check_outputs(rd, INGEST_OUTPUTS)
@@ -270,7 +271,7 @@ def _check_files(rd: RunDir, plans: list[DevicePlan], notes: list[str], say: Cal
 
 
 def align_run(run_dir: str | Path, *, rates: tuple[float, ...] | list[float] = DEFAULT_RATES,
-              progress: Callable[[str], None] | None = None,
+              progress: Progress | None = None,
               accept_low_confidence: tuple[str, ...] = ()) -> IngestResult:
     """Redo the clock alignment and views from an ingested run's streams/ (e.g. after a
     manual [timing] offset was added to run.toml); writes aligned/ and timing.json."""
@@ -291,7 +292,7 @@ def align_run(run_dir: str | Path, *, rates: tuple[float, ...] | list[float] = D
 
 
 def _align_locked(rd: RunDir, info: RunInfo, kin, rates: tuple[float, ...],
-                  progress: Callable[[str], None] | None, accept: tuple[str, ...]) -> IngestResult:
+                  progress: Progress | None, accept: tuple[str, ...]) -> IngestResult:
     result = IngestResult(run_dir=rd.root)
     tables, sources = {}, {}
     for path in sorted(rd.streams.glob("*.parquet")):
@@ -313,7 +314,7 @@ def _align_locked(rd: RunDir, info: RunInfo, kin, rates: tuple[float, ...],
     with atomic_group(rd.root, ALIGN_OUTPUTS) as staging:
         adir, tfile = _staged(staging, ALIGN_OUTPUTS)
         _align_and_write(rd, info, kin, tables, rd.streams, adir, tfile, sources, rates, result,
-                         progress or (lambda msg: None), accept)
+                         say_to(progress, "align"), accept)
     _warn(result)
     return result
 

@@ -26,6 +26,7 @@ from fusionctl.io.atomic import atomic_dir
 from fusionctl.io.parquet import read_table
 from fusionctl.io.poses import JOINTS, rotations
 from fusionctl.io.text import sha256_of
+from fusionctl.progress import Progress, say_to
 from fusionctl.rundir import RunDir, RunInfo, read_run_toml
 
 DEVICE = "poses"
@@ -39,12 +40,13 @@ def is_pose_run(run_dir: str | Path) -> bool:
         return False
 
 
-def ingest_pose_table(run_dir: str | Path, *, formats: dict[str, str] | None = None, progress=None):
+def ingest_pose_table(run_dir: str | Path, *, formats: dict[str, str] | None = None,
+                      progress: Progress | None = None):
     """Read the pose table of a pose-table run and write ``streams/poses.parquet`` atomically.
-    Returns an ``IngestResult`` (no aligned streams, no timing)."""
+    Returns an ``IngestResult`` (no aligned streams, no timing); ``progress`` gets an "ingest" note per step."""
     from fusionctl.stages.ingest import IngestResult, _kinematics, _rel, _toml_text
 
-    say = progress or (lambda msg: None)
+    say = say_to(progress, "ingest")
     rd = RunDir(run_dir)
     info = read_run_toml(rd.root)
     run_toml = rd.run_toml

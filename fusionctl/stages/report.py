@@ -12,7 +12,6 @@ error (the metrics table is the report's point), raised as ``ReportError`` (exit
 from __future__ import annotations
 
 import json
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +24,7 @@ from fusionctl.errors import FusionError, ReportError
 from fusionctl.io.atomic import atomic_dir
 from fusionctl.io.outputs import check_output
 from fusionctl.io.parquet import read_metadata, read_table
+from fusionctl.progress import Progress, emit
 from fusionctl.report import analysis
 from fusionctl.report.model import (
     ErrorSeries, EstimatorInfo, RunData, StreamPanel, Trace, estimator_order, palette_for,
@@ -607,12 +607,11 @@ def _report_one(run_dir: Path) -> tuple[Path | None, str]:
         return None, str(exc)
 
 
-def _render_runs(todo: list[CampaignRun], jobs: int, progress) -> None:
+def _render_runs(todo: list[CampaignRun], jobs: int, progress: Progress | None) -> None:
     if jobs <= 1 or len(todo) <= 1:
         results = []
         for k, run in enumerate(todo, 1):
-            if progress:
-                progress(k, len(todo), run.name)
+            emit(progress, "report", done=k, total=len(todo), item=run.name)
             results.append(_report_one(run.dir))
     else:
         import multiprocessing as mp
@@ -623,8 +622,7 @@ def _render_runs(todo: list[CampaignRun], jobs: int, progress) -> None:
         with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
             results = []
             for k, res in enumerate(pool.map(_report_one, [r.dir for r in todo]), 1):
-                if progress:
-                    progress(k, len(todo), todo[k - 1].name)
+                emit(progress, "report", done=k, total=len(todo), item=todo[k - 1].name)
                 results.append(res)
     for run, (index, error) in zip(todo, results):
         if index is not None:
@@ -645,13 +643,13 @@ def _write_report_dir(target: Path, html: str, figs: list) -> Path:
 
 
 def report_campaign(root: str | Path, *, runs: str = "stale", jobs: int = 1,
-                    progress: Callable[[int, int, str], None] | None = None) -> Path:
+                    progress: Progress | None = None) -> Path:
     """Render ``<root>/report/index.html`` for a campaign; returns it.
 
     ``runs``: "stale" renders the run reports that are missing or older than their inputs,
     "all" re-renders every run report, "none" only the campaign page; ``jobs`` run reports
     render in parallel processes. A run whose report fails is listed with its error; the
-    campaign report itself still renders.
+    campaign report itself still renders. ``progress`` gets a "report" step per run report.
     """
     from fusionctl.report import aggregate, figures, render
 
@@ -745,7 +743,7 @@ def _href_rel(from_dir: Path, target: Path) -> str:
 
 
 def report(path: str | Path, *, runs: str = "stale", jobs: int = 1,
-           progress: Callable[[int, int, str], None] | None = None) -> Path:
+           progress: Progress | None = None) -> Path:
     """Report a run directory or a campaign folder, whichever ``path`` is (``runs``, ``jobs``
     and ``progress`` apply to campaigns)."""
     p = Path(path)
@@ -761,17 +759,6 @@ def report(path: str | Path, *, runs: str = "stale", jobs: int = 1,
 
     raise ConfigError("neither a run directory (no run.toml) nor a campaign folder "
                       "(no campaign.json, no run folders)", file=p)
-
-
-def stderr_progress() -> Callable[[int, int, str], None] | None:
-    """A progress callback printing to stderr when it is a terminal, else None."""
-    if not sys.stderr.isatty():
-        return None
-
-    def show(k: int, n: int, name: str) -> None:
-        print(f"\rreport {k}/{n} {name}\033[K", end="" if k < n else "\n", file=sys.stderr, flush=True)
-
-    return show
 
 
 __all__ = ["report_run", "report_campaign", "report", "load_run", "load_campaign", "is_campaign"]

@@ -23,7 +23,8 @@ import tests.support.campaign as h
 from tests.support.processes import child_env
 from fusionctl.campaign import run_campaign
 from fusionctl.campaign.cache import manifest_path
-from fusionctl.campaign.progress import Progress
+from fusionctl.cli._progress import CampaignBar, CampaignLog, Eta, campaign_progress
+from fusionctl.progress import ProgressEvent
 from fusionctl.campaign.root import CampaignBusyError, lock_root
 from fusionctl.cli import cli
 from fusionctl.errors import OutputExistsError
@@ -393,7 +394,7 @@ def test_cli_option_errors_exit_2(tmp_path):
 
 def test_progress_line_counts_runs_stages_and_eta(tmp_path, log):
     out = io.StringIO()
-    progress = Progress(out, min_interval_s=0.0)
+    progress = CampaignBar(out, min_interval_s=0.0)
     s = campaign(tmp_path, progress=progress)
     progress.close()
     assert s.ok
@@ -422,19 +423,18 @@ def test_a_new_repetition_is_simulated_and_processed_alone(tmp_path, log):
 
 
 def test_progress_names_the_running_stages_and_holds_the_eta_until_stable():
-    from fusionctl.campaign.graph import Node, NodeState
-    from fusionctl.campaign.progress import Eta
-
     out = io.StringIO()
-    p = Progress(out, min_interval_s=0.0)
-    nodes = [Node(id=f"n{k}", stage="ingest", base=Path("."), func=print, config=None, run=f"r{k}")
-             for k in range(10)]
-    p.start("demo", nodes)
-    p.update("demo", nodes[0], NodeState(status="running"))
-    p.update("demo", nodes[1], NodeState(status="running"))
+    p = CampaignBar(out, min_interval_s=0.0)
+    for k in range(10):
+        p(ProgressEvent("ingest", "state", item=f"r{k}", status="pending"))
+    p(ProgressEvent("campaign", "start", total=10, message="demo"))
+    p(ProgressEvent("ingest", "state", item="r0", status="running"))
+    p(ProgressEvent("ingest", "state", item="r1", status="running"))
     line = p.line()
-    assert "2 running: ingest r0, ingest r1" in line and "ETA" not in line and "[" in line
-    p.update("demo", nodes[0], NodeState(status="computed"))
+    assert line.startswith("demo | [....................] | runs 0/10 | stages 0/10")
+    assert "2 running: ingest r0, ingest r1" in line and "ETA" not in line
+    p(ProgressEvent("ingest", "state", item="r0", status="computed", seconds=1.0))
+    assert "runs 1/10 | stages 1/10" in p.line()
     assert "ETA" not in p.line()                  # one finished stage is no basis for an ETA
     eta = Eta(alpha=0.5, min_stages=3)
     eta.observe(10.0, (2, 0, 10))
@@ -446,14 +446,26 @@ def test_progress_names_the_running_stages_and_holds_the_eta_until_stable():
 
 
 def test_piped_progress_prints_one_line_per_finished_stage(tmp_path, log):
-    from fusionctl.campaign.progress import LineProgress
-
     out = io.StringIO()
-    s = campaign(tmp_path, progress=LineProgress(out))
+    s = campaign(tmp_path, progress=CampaignLog(out))
     assert s.ok
     lines = out.getvalue().splitlines()
     assert len(lines) == total_stages(2) and "\r" not in out.getvalue()
     status, stage, run, seconds, unit = lines[0].split()
     assert status == "computed" and stage == "simulate" and unit == "s" and float(seconds) >= 0
     assert {ln.split()[2] for ln in lines} >= {"triangle_f150_r01", "campaign"}
-    assert Progress.for_stderr().__class__ is LineProgress          # pytest's stderr is not a terminal
+    assert campaign_progress().__class__ is CampaignLog          # pytest's stderr is not a terminal
+
+
+def test_campaign_sends_progress_events_only(tmp_path, log, capsys):
+    events: list[ProgressEvent] = []
+    s = campaign(tmp_path, progress=events.append)
+    assert s.ok and all(isinstance(e, ProgressEvent) for e in events)
+    n = total_stages(2)
+    pending = [e for e in events if e.kind == "state" and e.status == "pending"]
+    assert len(pending) == n and events[:n] == pending               # every planned stage, first
+    assert events[n] == ProgressEvent("campaign", "start", total=n, message="fake")
+    finished = [e for e in events if e.kind == "state" and e.status in ("computed", "skipped")]
+    assert len(finished) == n and {e.item for e in finished} >= {"triangle_f150_r01", ""}
+    assert ("", "campaign-report") in {(e.item, e.stage) for e in finished}
+    assert capsys.readouterr().err == ""                             # nothing drawn without a drawer

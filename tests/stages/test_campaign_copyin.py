@@ -15,7 +15,8 @@ from click.testing import CliRunner
 
 import tests.support.campaign as h
 from fusionctl.campaign import copyin
-from fusionctl.campaign.progress import Progress
+from fusionctl.cli._progress import CampaignBar, CampaignLog
+from fusionctl.progress import ProgressEvent
 from fusionctl.cli import cli
 from fusionctl.errors import ConfigError
 from fusionctl.rundir import read_run_toml
@@ -193,6 +194,9 @@ def test_progress_notes_go_above_the_progress_line():
     import io
 
     out = io.StringIO()
-    p = Progress(out)
-    p.note("run 'a' lies outside --root")
+    p = CampaignBar(out)
+    p(ProgressEvent("copy-in", "note", item="a", message="run 'a' lies outside --root"))
     assert out.getvalue() == "\r\x1b[Krun 'a' lies outside --root\n"
+    piped = io.StringIO()
+    CampaignLog(piped)(ProgressEvent("copy-in", "note", item="a", message="run 'a' lies outside --root"))
+    assert piped.getvalue() == "run 'a' lies outside --root\n"

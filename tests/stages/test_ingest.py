@@ -331,3 +331,14 @@ def test_column_groups_keep_vectors_together():
     groups = stage._column_groups(cols, 4)
     assert groups == [["a_0", "a_1", "a_2", "b"], ["c_0", "c_1", "c_2", "c_3", "c_4", "c_5"], ["d"]]
     assert sum(groups, []) == cols
+
+
+def test_ingest_reports_each_step_as_a_progress_note_and_prints_nothing(tmp_path, capsys):
+    from fusionctl.progress import ProgressEvent
+
+    events: list[ProgressEvent] = []
+    stage.ingest_run(_still_run(tmp_path / "still"), progress=events.append)
+    assert events and all(isinstance(e, ProgressEvent) and e.stage == "ingest" and e.kind == "note"
+                          for e in events)
+    assert events[0].message.startswith("reading ") and any(e.message.startswith("aligning clocks") for e in events)
+    assert capsys.readouterr().out == ""
