@@ -389,6 +389,7 @@ def _parse_sweep(doc: dict, file: Path, text: str, *, check_simulate: bool) -> S
             if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in values):
                 raise err("feeds are positive numbers in mm/s", f"{where}.values", i)
         elif check_simulate:
+            # the simulator's package imports pinocchio: only when a [simulate] table is parsed
             from fusionctl.sim.spec import apply_overrides, parse_simulate
 
             for v in values:
@@ -431,6 +432,7 @@ def sweep_points(sweep: SweepSpec) -> list[SweepPoint]:
 def point_pipeline(pipe: Pipeline, point: SweepPoint) -> Pipeline:
     """The campaign of one sweep point: ``pipe`` with the point's simulation values set,
     the sweep's repetitions, and no sweep."""
+    # the simulator's package imports pinocchio: only when a [simulate] table is parsed
     from fusionctl.sim.spec import apply_overrides
 
     values = dict(point.values)
@@ -518,6 +520,7 @@ def _calibration_value(value: Any, base: Path, raise_) -> str | None:
 
 def _check_simulate(doc: dict, file: Path, text: str) -> None:
     """The ``[simulate]`` table through the simulator's own parser (fusionctl.sim.spec)."""
+    # the simulator's package imports pinocchio: only when a [simulate] table is parsed
     from fusionctl.sim.spec import parse_simulate
 
     try:
