@@ -33,7 +33,6 @@ from fusionctl.errors import FusionError
 from fusionctl.io.atomic import RUN_LOCK, clean_temporaries, dir_lock, write_text
 from fusionctl.jsonsafe import json_safe
 from fusionctl.progress import Progress, emit
-from fusionctl.report.aggregate import file_slug
 from fusionctl.rundir import read_run_toml
 
 
@@ -159,7 +158,7 @@ def run_sweep(pipe: Pipeline, root: Path, *, t0: float, **kw) -> Summary:
     merged = Summary(pipeline=pipe.name, root=root, runs={}, campaign={}, failed=[], elapsed_s=0.0,
                      computed_stages=0, skipped_stages=0, blocked_stages=0, executor=kw.get("executor", "local"))
     for point in sweep_points(pipe.sweep):
-        folder = root / "points" / file_slug(point.name)
+        folder = root / "points" / stage_functions.file_slug(point.name)
         s = run_campaign(point_pipeline(pipe, point), folder, **kw)
         points.append({"name": point.name, "values": [[k, v] for k, v in point.values],
                        "root": folder.relative_to(root).as_posix(), "ok": s.ok})

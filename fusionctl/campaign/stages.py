@@ -135,6 +135,13 @@ def report_campaign(*, root: str) -> dict[str, Any]:
     return {"file": str(_report_campaign(root, runs="none"))}
 
 
+def file_slug(name: str) -> str:
+    """The report's file-safe name for ``name`` (a sweep point's folder is named so)."""
+    from fusionctl.report.aggregate import file_slug as _file_slug   # scipy, through core.metrics
+
+    return _file_slug(name)
+
+
 def report_sweep(*, root: str | Path) -> Path:
     """Render the sweep report of the sweep folder ``root``; returns its index.html."""
     from fusionctl.stages.report import report_sweep as _report_sweep
