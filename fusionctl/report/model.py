@@ -1,6 +1,6 @@
-"""What a report shows, as plain data: filled by ``fusionctl.stages.report``, drawn by
-``figures``, ``recording`` and ``render``. Positions in base (m), times in seconds since
-the run's time origin ``t0_ns`` on the reference clock."""
+"""What a report shows, as plain data: filled by ``run_loader`` and ``campaign_loader``,
+drawn by ``run_figures``, ``campaign_figures``, ``recording`` and ``render``. Positions in
+base (m), times in seconds since the run's time origin ``t0_ns`` on the reference clock."""
 
 from __future__ import annotations
 
@@ -35,7 +35,8 @@ _PAGE_NAMES: contextvars.ContextVar[tuple[str, ...]] = contextvars.ContextVar("f
                                                                               default=())
 
 
-def _family(name: str) -> str | None:
+def estimator_family(name: str) -> str | None:
+    """The built-in estimator a variant name belongs to ("fk-nominal" -> "fk"), else None."""
     for sep in ("-", "_", "+", "."):
         base = name.split(sep, 1)[0]
         if base != name and base in _FAMILY_SHADES:
@@ -48,11 +49,11 @@ def colour(name: str) -> str:
     if name in _FIXED:
         return _FIXED[name]
     names = _PAGE_NAMES.get()
-    fam = _family(name)
+    fam = estimator_family(name)
     if fam is not None:
-        members = sorted(n for n in set(names) | {name} if _family(n) == fam)
+        members = sorted(n for n in set(names) | {name} if estimator_family(n) == fam)
         return _FAMILY_SHADES[fam][members.index(name) % len(_FAMILY_SHADES[fam])]
-    others = sorted(n for n in set(names) | {name} if n not in _FIXED and _family(n) is None)
+    others = sorted(n for n in set(names) | {name} if n not in _FIXED and estimator_family(n) is None)
     if names:
         return _PALETTE[others.index(name) % len(_PALETTE)]
     return _PALETTE[int(hashlib.sha1(name.encode()).hexdigest(), 16) % len(_PALETTE)]
@@ -74,7 +75,7 @@ def estimator_order(names) -> list[str]:
     names = list(dict.fromkeys(names))
 
     def key(n: str):
-        fam = n if n in _ORDER else _family(n)
+        fam = n if n in _ORDER else estimator_family(n)
         return (_ORDER.index(fam) if fam in _ORDER else len(_ORDER), fam or n, n != fam, n)
 
     return sorted(names, key=key)
@@ -160,3 +161,38 @@ class RunData:
 
     def estimate_traces(self) -> list[Trace]:
         return [self.traces[n] for n in estimator_order(self.estimators) if n in self.traces]
+
+
+SCORED = ("ok", "partial")   # campaign run statuses whose metrics are in the campaign's tables
+
+
+@dataclass
+class CampaignRun:
+    """One run of a campaign as the campaign report lists it."""
+
+    name: str
+    dir: Path | None
+    path: str = ""
+    feed_mm_s: float | None = None
+    repetition: int | None = None
+    status: str = "ok"          # ok | partial (scored, a stage failed) | failed | not evaluated | reference
+    error: str = ""
+    metrics: dict[str, Any] | None = None
+    report: Path | None = None  # the run's index.html when it exists
+
+
+@dataclass
+class CampaignData:
+    """Every run of a campaign folder (``campaign_loader.load_campaign``)."""
+
+    root: Path
+    name: str
+    runs: list[CampaignRun] = field(default_factory=list)
+    spec: dict[str, Any] = field(default_factory=dict)
+    # campaign-summary.json "failed": {"stage", "run" (None: a campaign stage), "error"} each
+    failed_stages: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def scored(self) -> list[CampaignRun]:
+        """The runs in the campaign's tables: evaluated, whether or not some stage of theirs failed."""
+        return [r for r in self.runs if r.status in SCORED and r.metrics is not None]
