@@ -57,8 +57,8 @@ def _rmse(est, tt: np.ndarray, tcp: np.ndarray) -> np.ndarray:
 def run(quick: bool = False) -> dict:
     """Simulate, ingest, calibrate and score; returns per-path RMSE tables (um) and the verdicts."""
     from fusionctl.config import build_config, load_toml
+    from fusionctl.campaign.pipeline import pipelines_dir
     from fusionctl.estimators import RunContext, call_estimator, registry
-    from fusionctl.pipeline import pipelines_dir
     from fusionctl.sim import parse_simulate, simulate_campaign
     from fusionctl.stages.calibrate import calibrate_runs
     from fusionctl.stages.ingest import ingest_run

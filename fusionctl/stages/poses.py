@@ -36,6 +36,7 @@ from fusionctl.io.digest import sha256_of
 from fusionctl.io.parquet import read_table, write_table
 from fusionctl.io.poses import JOINTS, rotations
 from fusionctl.robots import calibration_to_toml, load_calibration, load_robot
+from fusionctl.progress import Progress, say_to
 from fusionctl.rundir import RunDir, RunInfo, read_run_toml
 from fusionctl.runinputs import resolve_robot, toml_text
 
@@ -60,10 +61,11 @@ class PoseTableIngest:
 
 
 def ingest_pose_table(run_dir: str | Path, *, formats: dict[str, str] | None = None,
-                      progress=None) -> PoseTableIngest:
+                      progress: Progress | None = None) -> PoseTableIngest:
     """Read the pose table of a pose-table run and write ``streams/poses.parquet`` atomically
-    (no aligned streams, no timing: ``ingest_run`` reports it as its IngestResult)."""
-    say = progress or (lambda msg: None)
+    (no aligned streams, no timing: ``ingest_run`` reports it as its IngestResult);
+    ``progress`` gets an "ingest" note per step."""
+    say = say_to(progress, "ingest")
     rd = RunDir(run_dir)
     info = read_run_toml(rd.root)
     run_toml = rd.run_toml

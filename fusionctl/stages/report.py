@@ -14,13 +14,12 @@ Reading a run or a campaign is ``fusionctl.report.run_loader`` and
 from __future__ import annotations
 
 import os
-import sys
-from collections.abc import Callable
 from pathlib import Path
 
 from fusionctl.errors import ConfigError, FusionError, ReportError
 from fusionctl.io.atomic import atomic_dir
 from fusionctl.io.outputs import check_output
+from fusionctl.progress import Progress, emit
 from fusionctl.report import aggregate
 from fusionctl.report.campaign_loader import (
     campaign_evidence, campaign_roles, is_campaign, load_campaign, report_is_stale,
@@ -65,12 +64,11 @@ def _report_one(run_dir: Path) -> tuple[Path | None, str]:
         return None, str(exc)
 
 
-def _render_runs(todo: list[CampaignRun], jobs: int, progress) -> None:
+def _render_runs(todo: list[CampaignRun], jobs: int, progress: Progress | None) -> None:
     if jobs <= 1 or len(todo) <= 1:
         results = []
         for k, run in enumerate(todo, 1):
-            if progress:
-                progress(k, len(todo), run.name)
+            emit(progress, "report", done=k, total=len(todo), item=run.name)
             results.append(_report_one(run.dir))
     else:
         import multiprocessing as mp
@@ -81,8 +79,7 @@ def _render_runs(todo: list[CampaignRun], jobs: int, progress) -> None:
         with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
             results = []
             for k, res in enumerate(pool.map(_report_one, [r.dir for r in todo]), 1):
-                if progress:
-                    progress(k, len(todo), todo[k - 1].name)
+                emit(progress, "report", done=k, total=len(todo), item=todo[k - 1].name)
                 results.append(res)
     for run, (index, error) in zip(todo, results):
         if index is not None:
@@ -103,13 +100,13 @@ def _write_report_dir(target: Path, html: str, figs: list) -> Path:
 
 
 def report_campaign(root: str | Path, *, runs: str = "stale", jobs: int = 1,
-                    progress: Callable[[int, int, str], None] | None = None) -> Path:
+                    progress: Progress | None = None) -> Path:
     """Render ``<root>/report/index.html`` for a campaign; returns it.
 
     ``runs``: "stale" renders the run reports that are missing or older than their inputs,
     "all" re-renders every run report, "none" only the campaign page; ``jobs`` run reports
     render in parallel processes. A run whose report fails is listed with its error; the
-    campaign report itself still renders.
+    campaign report itself still renders. ``progress`` gets a "report" step per run report.
     """
     from fusionctl.report import campaign_figures, render  # matplotlib, jinja2: see report_run
 
@@ -171,7 +168,7 @@ def _href_rel(from_dir: Path, target: Path) -> str:
 
 
 def report(path: str | Path, *, runs: str = "stale", jobs: int = 1,
-           progress: Callable[[int, int, str], None] | None = None) -> Path:
+           progress: Progress | None = None) -> Path:
     """Report a run directory or a campaign folder, whichever ``path`` is (``runs``, ``jobs``
     and ``progress`` apply to campaigns)."""
     p = Path(path)
@@ -183,17 +180,6 @@ def report(path: str | Path, *, runs: str = "stale", jobs: int = 1,
         return report_campaign(p, runs=runs, jobs=jobs, progress=progress)
     raise ConfigError("neither a run directory (no run.toml) nor a campaign folder "
                       "(no campaign.json, no run folders)", file=p)
-
-
-def stderr_progress() -> Callable[[int, int, str], None] | None:
-    """A progress callback printing to stderr when it is a terminal, else None."""
-    if not sys.stderr.isatty():
-        return None
-
-    def show(k: int, n: int, name: str) -> None:
-        print(f"\rreport {k}/{n} {name}\033[K", end="" if k < n else "\n", file=sys.stderr, flush=True)
-
-    return show
 
 
 # load_run, load_campaign, is_campaign and campaign_evidence belong to the report model

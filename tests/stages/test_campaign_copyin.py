@@ -15,7 +15,8 @@ from click.testing import CliRunner
 
 import tests.support.campaign as h
 from fusionctl.campaign import copyin
-from fusionctl.campaign.progress import Progress
+from fusionctl.cli._progress import CampaignBar, CampaignLog
+from fusionctl.progress import ProgressEvent
 from fusionctl.cli import cli
 from fusionctl.errors import ConfigError
 from fusionctl.rundir import read_run_toml
@@ -38,7 +39,7 @@ def log(tmp_path, monkeypatch) -> Path:
     monkeypatch.setenv("FUSIONCTL_TEST_LOG", str(path))
     monkeypatch.setattr("fusionctl.campaign.runner.default_stages", h.fake_stages)
     # the shipped plugins do not know the fakes: names are checked, configs are not
-    monkeypatch.setattr("fusionctl.pipeline._check_estimators", lambda pipe, text: None)
+    monkeypatch.setattr("fusionctl.campaign.pipeline._check_estimators", lambda pipe, text: None)
     return path
 
 
@@ -193,6 +194,9 @@ def test_progress_notes_go_above_the_progress_line():
     import io
 
     out = io.StringIO()
-    p = Progress(out)
-    p.note("run 'a' lies outside --root")
+    p = CampaignBar(out)
+    p(ProgressEvent("copy-in", "note", item="a", message="run 'a' lies outside --root"))
     assert out.getvalue() == "\r\x1b[Krun 'a' lies outside --root\n"
+    piped = io.StringIO()
+    CampaignLog(piped)(ProgressEvent("copy-in", "note", item="a", message="run 'a' lies outside --root"))
+    assert piped.getvalue() == "run 'a' lies outside --root\n"
