@@ -46,7 +46,7 @@ def _simulated(folder: Path) -> tuple[Measurements, RobotKinematics, str] | None
         from fusionctl.sim import simulate_campaign
         from fusionctl.sim.spec import single_path_spec
         from fusionctl.stages.ingest import ingest_run
-        from fusionctl.stages.run import load_aligned, robot_context
+        from fusionctl.stages.estimate import load_aligned, robot_context
     except ImportError:
         return None
     run = simulate_campaign(single_path_spec("triangle", 150.0, 1, seed=0, robot="ur5e"), folder / "camp")[0]

@@ -62,7 +62,7 @@ def run(quick: bool = False) -> dict:
     from fusionctl.sim import parse_simulate, simulate_campaign
     from fusionctl.stages.calibrate import calibrate_runs
     from fusionctl.stages.ingest import ingest_run
-    from fusionctl.stages.run import load_aligned, robot_context
+    from fusionctl.stages.estimate import load_aligned, robot_context
 
     pipeline = Path(pipelines_dir()) / "walderich2024.toml"
     spec = parse_simulate(load_toml(pipeline), file=pipeline)

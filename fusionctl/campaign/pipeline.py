@@ -116,7 +116,7 @@ class EstimatorEntry:
     calibration: str | None      # None: the pipeline's; "none": nominal model; "fit"; or an absolute path
     robot: str | None            # None: the pipeline's robot (or run.toml's when that is unset)
     index: int                   # 1-based position among the [[estimators]] tables
-    timeout_s: float | None = None   # None: fusionctl.stages.run.DEFAULT_TIMEOUT_S
+    timeout_s: float | None = None   # None: fusionctl.stages.estimate.DEFAULT_TIMEOUT_S
 
 
 @dataclass(frozen=True)

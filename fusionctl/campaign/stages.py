@@ -84,7 +84,7 @@ def estimate(*, run_dir: str, name: str, label: str, values: dict | None = None,
              calibration: str | None = None, robot: str | None = None,
              timeout_s: float | None = None) -> dict[str, Any]:
     """One estimator on one run; ``timeout_s`` None: the run stage's default timeout."""
-    from fusionctl.stages.run import DEFAULT_TIMEOUT_S, run_estimator
+    from fusionctl.stages.estimate import DEFAULT_TIMEOUT_S, run_estimator
 
     path = run_estimator(run_dir, name, values or None, label=label, calibration=calibration, robot=robot,
                          timeout_s=DEFAULT_TIMEOUT_S if timeout_s is None else timeout_s)

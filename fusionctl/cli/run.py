@@ -13,7 +13,7 @@ from fusionctl.cli._common import jobs_option, json_option, map_runs, resolve_jo
 from fusionctl.config import load_toml, parse_set_pairs
 from fusionctl.errors import ConfigError, FusionError
 from fusionctl.estimators import registry
-from fusionctl.stages.run import DEFAULT_TIMEOUT_S, Outcome, check_label, check_timeout, merge_values, run_batch
+from fusionctl.stages.estimate import DEFAULT_TIMEOUT_S, Outcome, check_label, check_timeout, merge_values, run_batch
 
 
 class RunsFailed(FusionError):

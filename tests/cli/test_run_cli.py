@@ -1,4 +1,4 @@
-"""`fusionctl run` and fusionctl.stages.run: outputs, metadata, config merging, failure containment."""
+"""`fusionctl run` and fusionctl.stages.estimate: outputs, metadata, config merging, failure containment."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from fusionctl.errors import ConfigError, DataError, EstimatorError
 from fusionctl.estimators import registry
 from fusionctl.io.parquet import read_table, write_table
 from fusionctl.robots import calibration_to_toml
-from fusionctl.stages.run import Job, merge_values, run_batch, run_estimator
+from fusionctl.stages.estimate import Job, merge_values, run_batch, run_estimator
 from fusionctl_estimators.fk import FKEstimator
 
 BAD_PLUGINS = '''

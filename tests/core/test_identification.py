@@ -144,7 +144,7 @@ def test_calibrate_command_writes_a_file_the_estimators_use(tmp_path):
 
     from tests.support.evaluation_synth import TRUE_CAL, make_run
     from fusionctl.cli import cli
-    from fusionctl.stages.run import run_estimator
+    from fusionctl.stages.estimate import run_estimator
 
     cal_run = make_run(tmp_path / "cal", path="calibration", seed=5, dwell_poses=24, estimates=False).root
     held = make_run(tmp_path / "tri", seed=6, estimates=False).root

@@ -12,7 +12,7 @@ from fusionctl.estimators import Estimate
 from fusionctl.errors import EstimatorError
 from fusionctl.io.parquet import read_table
 from fusionctl.robots import load_robot, load_tool
-from fusionctl.stages.run import run_estimator
+from fusionctl.stages.estimate import run_estimator
 
 
 def _matrix(q: np.ndarray) -> np.ndarray:

@@ -4,7 +4,7 @@ result or a FusionError (a ConfigError, exit 2) naming where, never another exce
 Parsers: fusionctl.config.load_toml / build_config / parse_set_pairs, fusionctl.rundir.read_run_toml,
 fusionctl.robots.load_robot / load_tool / load_calibration, fusionctl.campaign.pipeline.load_pipeline,
 fusionctl.sim.spec.parse_simulate / apply_overrides, and the estimator config merge of
-`fusionctl run --config/--set` (fusionctl.stages.run.merge_values). Inputs are mutations
+`fusionctl run --config/--set` (fusionctl.stages.estimate.merge_values). Inputs are mutations
 of the shipped files (tests/support/fuzz.py): text damage (cut, flipped bytes, lines dropped or
 doubled) and documents with keys re-typed, removed or added.
 """
@@ -323,7 +323,7 @@ def test_simulate_overrides_never_crash(pairs):
                        toml_values, max_size=2))
 def test_estimator_config_merge_never_crashes(file_doc, set_values):
     """`fusionctl run -e ekf -e fk --config FILE --set ...`: what merge_values makes of any file."""
-    from fusionctl.stages.run import merge_values
+    from fusionctl.stages.estimate import merge_values
 
     jobs = only_fusion_errors(lambda: merge_values([("ekf", "ekf"), ("fk", "fk")], file_doc, set_values, REGISTRY))
     assert jobs is None or [j.label for j in jobs] == ["ekf", "fk"]

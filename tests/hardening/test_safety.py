@@ -556,7 +556,7 @@ def test_a_plugin_that_holds_the_gil_is_ended_by_the_hard_limit(ingested, plugin
     grace, HARD_LIMIT_GRACE_S) after the timeout, faulthandler ends the process (exit 1)."""
     import subprocess
 
-    from fusionctl.stages.run import HARD_LIMIT_GRACE_S
+    from fusionctl.stages.estimate import HARD_LIMIT_GRACE_S
 
     proc = subprocess.run([sys.executable, "-c", "from fusionctl.cli import main; main()", "run", str(ingested),
                            "-e", "holds-gil", "--timeout", "1"], capture_output=True, text=True,

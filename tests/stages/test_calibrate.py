@@ -209,7 +209,7 @@ def test_the_nominal_baseline_fits_the_reflector_offset_and_says_so():
 # --- the round trip: calibrate never writes what run rejects ----------------------------------------------------
 
 def test_calibrate_output_is_accepted_by_run_and_impossible_files_are_refused(runs, tmp_path):
-    from fusionctl.stages.run import run_estimator
+    from fusionctl.stages.estimate import run_estimator
 
     out = tmp_path / "cal.toml"
     res = CliRunner().invoke(cli, ["calibrate", str(runs["cal"].root), "--out", str(out), "--bounds-scale", "10"])

@@ -197,7 +197,7 @@ def true_robot(run):
 def test_on_a_simulated_run_fk_error_masks_the_nominal_ekf_and_the_elastic_ekf_beats_rpd(simulated):
     from fusionctl.config import build_config
     from fusionctl.estimators import RunContext, call_estimator, registry
-    from fusionctl.stages.run import load_aligned
+    from fusionctl.stages.estimate import load_aligned
 
     run = simulated
     truth, _ = read_table(RunDir(run).truth)

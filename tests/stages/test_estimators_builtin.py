@@ -17,7 +17,7 @@ from fusionctl.errors import ConfigError, EstimatorError
 from fusionctl.estimators import registry
 from fusionctl.io.parquet import read_table, write_table
 from fusionctl.robots import load_robot, load_tool
-from fusionctl.stages.run import load_aligned, robot_context, run_estimator
+from fusionctl.stages.estimate import load_aligned, robot_context, run_estimator
 from fusionctl.rundir import read_run_toml
 from fusionctl.plugin import API_VERSION, Estimator
 from fusionctl.testing import check_estimator, load_registered, synthetic_run

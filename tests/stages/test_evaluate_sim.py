@@ -21,7 +21,7 @@ from fusionctl.stages.calibrate import calibrate_runs
 from fusionctl.stages.evaluate import evaluate_run
 from fusionctl.stages.ingest import ingest_run
 from fusionctl.stages.registration import fit_registration_runs
-from fusionctl.stages.run import run_estimator
+from fusionctl.stages.estimate import run_estimator
 
 pytestmark = pytest.mark.slow
 

@@ -19,7 +19,7 @@ from fusionctl.cli import cli
 from fusionctl.rundir import RunDir
 from fusionctl.io.parquet import read_table
 from fusionctl.stages.evaluate import evaluate_run
-from fusionctl.stages.run import run_estimator
+from fusionctl.stages.estimate import run_estimator
 
 
 @pytest.fixture(scope="module")

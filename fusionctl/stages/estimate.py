@@ -1,4 +1,5 @@
-"""The run stage: aligned/ -> estimator plugin -> estimates/<label>.parquet.
+"""The estimate stage (the ``fusionctl run`` command, the campaign's ``estimate`` node):
+aligned/ -> estimator plugin -> estimates/<label>.parquet.
 
 ``run_estimator`` runs one estimator on one ingested run; ``run_batch`` runs several
 estimators on several runs, containing failures so that the others still complete.
