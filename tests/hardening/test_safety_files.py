@@ -339,7 +339,8 @@ def test_a_campaign_stage_that_meets_a_full_disk_fails_in_one_line_naming_the_pa
 def test_a_failed_swap_of_a_resimulated_run_keeps_the_previous_run(tmp_path, monkeypatch):
     """The simulate stage moved the old run aside, then could fail to move the new one in: the
     old one sat in .fusionctl/.tmp-old-*, which the next campaign start deletes."""
-    import fusionctl.sim as sim
+    import fusionctl.sim.campaign as sim_campaign
+    import fusionctl.sim.spec as sim_spec
     from fusionctl.campaign import stages
 
     root = tmp_path / "root"
@@ -350,8 +351,8 @@ def test_a_failed_swap_of_a_resimulated_run_keeps_the_previous_run(tmp_path, mon
         (out / only).mkdir(parents=True)
         (out / only / "run.toml").write_text("new")
 
-    monkeypatch.setattr(sim, "parse_simulate", lambda doc, file: None)
-    monkeypatch.setattr(sim, "simulate_campaign", fake_simulate)
+    monkeypatch.setattr(sim_spec, "parse_simulate", lambda doc, file: None)
+    monkeypatch.setattr(sim_campaign, "simulate_campaign", fake_simulate)
     real, failed = os.replace, []
 
     def busy(src, dst):
