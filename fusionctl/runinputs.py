@@ -226,9 +226,9 @@ class TrackedRun:
         return self.robot["t_ns"].cast(pl.Int64).to_numpy()
 
 
-def load_inputs(run_dir: str | Path, *, calibration: str | Path | None = None, truth: bool = True) -> TrackedRun:
+def load_inputs(run_dir: str | Path, *, calibration: str | Path | None = None, truth: bool = False) -> TrackedRun:
     """Read run.toml, aligned/robot and aligned/tracker (and, for scoring, the truth when the run
-    has one; ``truth=False`` for everything that is not scoring: calibration, registration).
+    has one; only scoring passes ``truth=True``: calibration and registration never do).
     EvaluationError (exit 1) when the run is not ingested."""
     rd = RunDir(run_dir)
     info = read_run_toml(rd.root)

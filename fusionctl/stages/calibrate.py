@@ -276,7 +276,7 @@ def validate_calibration(cal: Calibration, run_dirs: Sequence[str | Path], *, sp
         models["nominal"] = (RobotKinematics(spec, None, tool), None, nominal[0], nominal[1])
     out = []
     for d in run_dirs:
-        inputs = load_inputs(d, calibration="none")   # validation is scoring: it may read the truth
+        inputs = load_inputs(d, calibration="none", truth=True)   # validation is scoring
         robot_file = inputs.rd.aligned_stream("robot")
         q_motor = column_array(inputs.robot, Q, robot_file)
         qd = column_array(inputs.robot, QD, robot_file) if has_columns(inputs.robot, QD) else None

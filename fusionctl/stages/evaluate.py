@@ -327,7 +327,7 @@ def evaluate_run(run_dir: str | Path, *, mode: str | None = None, registration: 
         source = "fk"
         if calibration is None:
             calibration = Path(registration)
-    inputs = load_inputs(run_dir, calibration=calibration)
+    inputs = load_inputs(run_dir, calibration=calibration, truth=True)
     files = _estimate_files(inputs.rd, estimators)
     n_valid = int(np.all(np.isfinite(inputs.tracker_xyz), axis=1).sum())
     if n_valid < MIN_TRACKER_POINTS:
@@ -359,7 +359,7 @@ def evaluate_run(run_dir: str | Path, *, mode: str | None = None, registration: 
 def _commanded_xyz(run: Path) -> tuple[np.ndarray, np.ndarray] | None:
     """The commanded path (t_ns, xyz in base) of a run, None when it has none or cannot be read."""
     try:
-        inputs = load_inputs(run)
+        inputs = load_inputs(run, truth=True)    # scoring: ISO 9283 against the commanded path
     except FusionError:
         return None
     cmd = commanded_path(inputs)

@@ -29,10 +29,10 @@ ROOT = Path(__file__).resolve().parents[2]
 PKG = ROOT / "fusionctl"
 # every code path that is not scoring: it may not name the truth, the simulator or its parameters
 NOT_SCORING = [*sorted((ROOT / "plugins" / "fusionctl_estimators").glob("*.py")),
-               PKG / "estimators.py", PKG / "stages" / "run.py", PKG / "stages" / "ingest.py",
+               PKG / "estimators.py", PKG / "plugin.py", PKG / "stages" / "estimate.py", PKG / "stages" / "ingest.py",
                PKG / "stages" / "noise.py", PKG / "core" / "registration.py", PKG / "core" / "identification.py",
                PKG / "core" / "calibration_parameters.py",
-               PKG / "core" / "elastic.py",
+               PKG / "core" / "elastic.py", PKG / "core" / "ik.py",
                # ekf_synthetic.py makes test data with its own truth: not a path estimators run on
                *sorted(p for p in (PKG / "core" / "filters").glob("*.py") if p.name != "ekf_synthetic.py"),
                *sorted((PKG / "io").glob("*.py"))]
@@ -195,8 +195,10 @@ def test_the_guard_is_not_vacuous(sim_runs, tmp_path, monkeypatch):
     from fusionctl.runinputs import load_inputs
 
     with pytest.raises((PermissionError, FusionError), match="off limits"):
-        load_inputs(run)
+        load_inputs(run, truth=True)
     assert guard.hits and guard.hits[0].endswith("truth.parquet")
+    guard.hits.clear()
+    assert load_inputs(run).truth is None and guard.hits == []      # not scoring: the truth stays shut
 
 
 def test_a_simulated_run_toml_has_no_physics_and_the_truth_lives_in_truth(tmp_path):

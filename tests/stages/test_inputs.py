@@ -145,7 +145,7 @@ def test_an_unknown_robot_in_run_toml_exits_2_naming_run_toml(synth, tmp_path, s
 # --- scoring: the truth without the simulator, score_run ----------------------------------------------
 
 def test_the_truth_source_uses_the_simulators_true_calibration(synth):
-    inputs = load_inputs(synth)
+    inputs = load_inputs(synth, truth=True)
     kin = source_poses(inputs, "truth").kin
     expected = replace(true_robot(inputs.truth_meta, inputs.tool, compliance=False)[0], robot=inputs.spec.name)
     assert expected.delta_theta != (0.0,) * 6 and kin.robot == inputs.spec.calibrated(expected)
@@ -157,7 +157,7 @@ def test_score_run_is_what_evaluate_writes(synth, tmp_path):
     code, out = invoke("evaluate", run, "--mode", "self")
     assert code == 0, out
     written = (run / "evaluation" / "metrics.json").read_text()
-    inputs = load_inputs(run)
+    inputs = load_inputs(run, truth=True)
     fit = read_registration(run / "evaluation" / "registration.json")
     files = {p.stem: p for p in sorted(RunDir(run).estimates.glob("*.parquet"))}
     before = {p: p.stat().st_mtime_ns for p in run.rglob("*") if p.is_file()}
