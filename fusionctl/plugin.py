@@ -47,8 +47,10 @@ import polars as pl
 
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.config import setting
+from fusionctl.io.formats import Format
+from fusionctl.io.stream import Stream
 from fusionctl.core.robot import N_JOINTS, Calibration, RobotSpec, Tool
-from fusionctl.errors import ConfigError, EstimatorError, nearest
+from fusionctl.errors import ConfigError, DataError, EstimatorError, nearest
 from fusionctl.rundir import RunInfo
 
 if TYPE_CHECKING:   # the lazily imported maths, for type checkers (see __getattr__)
@@ -488,4 +490,6 @@ __all__ = [
     "cartesian_complementary", "replace_measured_components", "white_noise_std",
     # the elastic-joint model (module: elastic.link_angles, elastic.deflected_angles, ...)
     "elastic",
+    # a raw-format plugin (entry-point group fusionctl.formats)
+    "Format", "Stream", "setting", "DataError",
 ]

@@ -166,3 +166,62 @@ def test_an_api_1_plugin_runs_with_one_deprecation_warning_naming_it(monkeypatch
     for label in ("a", "b"):
         xyz = read_table(root / "estimates" / f"{label}.parquet")[0].select("x", "y", "z").to_numpy()
         np.testing.assert_allclose(xyz - truth.tcp, np.tile([0.0, 0.0, 0.001], (len(xyz), 1)), atol=1e-15)
+
+
+# --- raw-format plugins (entry-point group fusionctl.formats) -----------------------------------
+
+def _doc_format_example():
+    """The raw-format plugin of docs/plugins.md, executed as written."""
+    import re
+    import types
+
+    text = (Path(__file__).parents[2] / "docs" / "plugins.md").read_text()
+    section = text[text.index("## A raw-format plugin"):]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    module = types.ModuleType("my_package_daq")
+    sys.modules[module.__name__] = module          # dataclasses look their module up
+    try:
+        exec(compile(code, "docs/plugins.md", "exec"), module.__dict__)
+    finally:
+        del sys.modules[module.__name__]
+    return module
+
+
+class _EntryPoint:
+    def __init__(self, name, obj):
+        self.name, self.value, self.dist, self._obj = name, f"my_package.daq:{name}", None, obj
+
+    def load(self):
+        return self._obj
+
+
+def test_plugins_formats_lists_the_built_in_readers():
+    res = CliRunner().invoke(cli, ["plugins", "--formats", "--json"])
+    assert res.exit_code == 0, res.output
+    listed = {e["name"]: e for e in json.loads(res.output)}
+    assert set(listed) == {"rtde", "xsens", "optical-daq", "tracker-csv", "tracker-points", "rosbag",
+                           "ipa-poses", "pose-csv"}
+    assert listed["rosbag"]["kinds"] == ["robot", "imu", "tracker"] and listed["rtde"]["priority"] == 10
+
+
+def test_the_documented_format_plugin_registers_detects_and_reads(tmp_path, monkeypatch):
+    from fusionctl import registry
+    from fusionctl.errors import ConfigError
+    from fusionctl.io import detect
+
+    example = _doc_format_example()
+    installed = registry.entry_points(registry.FORMATS)
+    monkeypatch.setattr(registry, "entry_points", lambda group: (
+        installed + (_EntryPoint("my-daq", example.FORMAT), _EntryPoint("half-done", None))
+        if group == registry.FORMATS else ()))
+    res = CliRunner().invoke(cli, ["plugins", "--formats"])
+    assert res.exit_code == 0 and "my-daq  kinds: optical  priority 100" in res.output, res.output
+    assert "half-done  BROKEN" in res.output
+
+    log = tmp_path / "daq.csv"
+    log.write_text("t_s,v\n0.0,1.5\n0.002,2.5\n")
+    assert detect.detect(log) == "my-daq"
+    stream = detect.read(log, "optical", "my-daq", {"scale": 2.0})
+    assert stream.table["t_ns"].to_list() == [0, 2_000_000] and stream.table["velocity_0"].to_list() == [3.0, 5.0]
+    with pytest.raises(ConfigError, match="must be positive"):
+        detect.check_options("my-daq", "optical", {"scale": 0.0}, file="run.toml")
