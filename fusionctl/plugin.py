@@ -48,6 +48,7 @@ import polars as pl
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.config import setting
 from fusionctl.io.formats import Format
+from fusionctl.io.schemas import column_family
 from fusionctl.io.stream import Stream
 from fusionctl.core.robot import N_JOINTS, Calibration, RobotSpec, Tool
 from fusionctl.errors import ConfigError, DataError, EstimatorError, nearest
@@ -71,6 +72,11 @@ API_VERSION = 2
 RESERVED_COLUMNS = ("t_ns", "x", "y", "z", "cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz",
                     *(f"q_{i}" for i in range(N_JOINTS)), "qw", "qx", "qy", "qz")
 QUATERNION_COLUMNS = ("qw", "qx", "qy", "qz")
+# The robot stream's joint and TCP columns (schemas/robot.toml), in joint order.
+Q_COLUMNS = column_family("robot", "actual_q_{i}")               # encoder angles, rad
+QD_COLUMNS = column_family("robot", "actual_qd_{i}")             # encoder rates, rad/s
+TARGET_Q_COLUMNS = column_family("robot", "target_q_{i}")        # commanded angles, rad
+TCP_POSE_COLUMNS = column_family("robot", "actual_TCP_pose_{i}") # controller's TCP: x y z (m), rotation vector (rad)
 _COV_INDEX = (("cov_xx", 0, 0), ("cov_xy", 0, 1), ("cov_xz", 0, 2),
               ("cov_yy", 1, 1), ("cov_yz", 1, 2), ("cov_zz", 2, 2))
 _DIAG_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
@@ -477,6 +483,7 @@ __all__ = [
     "API_VERSION", "Estimator", "RunContext", "param",
     # what run() reads and returns
     "AlignedRun", "RobotContext", "Estimate", "QUATERNION_COLUMNS", "RESERVED_COLUMNS",
+    "Q_COLUMNS", "QD_COLUMNS", "TARGET_Q_COLUMNS", "TCP_POSE_COLUMNS",
     "workspace_radius_m", "WORKSPACE_REACHES", "DEFAULT_WORKSPACE_M",
     # the errors a plugin raises
     "ConfigError", "EstimatorError",

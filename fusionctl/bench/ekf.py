@@ -37,6 +37,7 @@ from fusionctl.core.filters.ekf import (
 )
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.robot import N_JOINTS
+from fusionctl.plugin import Q_COLUMNS, QD_COLUMNS
 from fusionctl.robots import load_robot, load_tool
 
 
@@ -56,8 +57,8 @@ def _simulated(folder: Path) -> tuple[Measurements, RobotKinematics, str] | None
     k = len(ctx.tool.optical)
     meas = Measurements(
         t_robot_ns=aligned.t_ns("robot"),
-        q_encoder=aligned.columns("robot", [f"actual_q_{i}" for i in range(N_JOINTS)]),
-        qd_encoder=aligned.columns("robot", [f"actual_qd_{i}" for i in range(N_JOINTS)]),
+        q_encoder=aligned.columns("robot", Q_COLUMNS),
+        qd_encoder=aligned.columns("robot", QD_COLUMNS),
         t_optical_ns=aligned.t_ns("optical"),
         v_optical=aligned.columns("optical", [f"velocity_{i + 1}" for i in range(k)]),
         t_imu_ns=aligned.t_ns("imu"), f_imu=aligned.columns("imu", ["acc_x", "acc_y", "acc_z"]))

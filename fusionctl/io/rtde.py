@@ -33,7 +33,7 @@ from fusionctl.io import schemas, text
 from fusionctl.io.formats import Format
 from fusionctl.io.stream import Stream
 
-REQUIRED = ("timestamp",) + tuple(f"actual_q_{i}" for i in range(6))
+REQUIRED = ("timestamp",) + schemas.column_family("robot", "actual_q_{i}")
 NAME = "rtde"
 # RTDE records at 1 Hz (slowest in practice) to 500 Hz (e-Series); timestamps in ms turn
 # 500 Hz into 0.5 Hz, so the floor sits between that and a jittery 1 Hz log

@@ -11,11 +11,10 @@ import numpy as np
 from fusionctl.plugin import (
     GRAVITY, ConfigError, Estimate, Estimator, EstimatorError, RobotKinematics, RunContext,
     cartesian_complementary, param, quaternions_from_matrices, replace_measured_components, white_noise_std,
+    Q_COLUMNS, QD_COLUMNS,
 )
 from fusionctl_estimators.fk import link_angles
 
-Q_COLUMNS = tuple(f"actual_q_{i}" for i in range(6))
-QD_COLUMNS = tuple(f"actual_qd_{i}" for i in range(6))
 ACC_COLUMNS = ("acc_x", "acc_y", "acc_z")
 
 

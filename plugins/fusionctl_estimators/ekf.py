@@ -25,10 +25,9 @@ import numpy as np
 from fusionctl.plugin import (
     N_JOINTS, AlignedRun, ConfigError, EKFSettings, Estimate, Estimator, EstimatorError, FilterDivergence,
     Measurements, RobotContext, RunContext, param, quaternions_from_matrices, run_ekf, tcp_from_result,
+    Q_COLUMNS, QD_COLUMNS,
 )
 
-Q_COLUMNS = tuple(f"actual_q_{i}" for i in range(N_JOINTS))
-QD_COLUMNS = tuple(f"actual_qd_{i}" for i in range(N_JOINTS))
 IMU_COLUMNS = ("acc_x", "acc_y", "acc_z")
 
 # Defaults measured, not assumed (docs/ekf.md "Tuning"): `fusionctl noise` on the calibration

@@ -8,10 +8,9 @@ from typing import Literal
 import numpy as np
 from fusionctl.plugin import (
     AlignedRun, ConfigError, Estimate, Estimator, RobotContext, RunContext, elastic, param, quaternions_from_matrices,
+    Q_COLUMNS, QD_COLUMNS,
 )
 
-Q_COLUMNS = tuple(f"actual_q_{i}" for i in range(6))
-QD_COLUMNS = tuple(f"actual_qd_{i}" for i in range(6))
 
 
 def link_angles(aligned: AlignedRun, robot: RobotContext, compensate: bool | None,

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from fusionctl.plugin import Estimate, Estimator, EstimatorError, RunContext, quaternions_from_rotvecs
+from fusionctl.plugin import Estimate, Estimator, EstimatorError, Q_COLUMNS, quaternions_from_rotvecs, RunContext
 
 TCP_COLUMNS = ("actual_TCP_pose_0", "actual_TCP_pose_1", "actual_TCP_pose_2")
 ROTVEC_COLUMNS = ("actual_TCP_pose_3", "actual_TCP_pose_4", "actual_TCP_pose_5")
-Q_COLUMNS = tuple(f"actual_q_{i}" for i in range(6))
 
 
 @dataclass(frozen=True)
