@@ -37,6 +37,16 @@ def golden_campaign(tmp_path_factory) -> Path:
     return root
 
 
+# --- simulated runs shared by the whole session (tests/support/simulated.py) -----------------
+
+@pytest.fixture(scope="session")
+def simulated(tmp_path_factory):
+    """The session's cache of simulated runs: ``simulated.copy(dest, path, feed, seed=...)``."""
+    from tests.support.simulated import SimulatedRuns
+
+    return SimulatedRuns(tmp_path_factory.mktemp("simulated"))
+
+
 # --- the slow mark (tests/support/slow.py) ---------------------------------------------------------
 
 def pytest_collection_modifyitems(config, items):

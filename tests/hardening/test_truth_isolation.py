@@ -201,9 +201,11 @@ def test_the_guard_is_not_vacuous(sim_runs, tmp_path, monkeypatch):
     assert load_inputs(run).truth is None and guard.hits == []      # not scoring: the truth stays shut
 
 
-def test_a_simulated_run_toml_has_no_physics_and_the_truth_lives_in_truth(tmp_path):
-    spec = single_path_spec("triangle", 150.0, seed=3, overrides={"path": {"standstill_end_s": 0.2}})
-    run = simulate_campaign(spec, tmp_path / "c")[0]
+SHORT_TRIANGLE = {"seed": 3, "overrides": {"path": {"standstill_end_s": 0.2}}}
+
+
+def test_a_simulated_run_toml_has_no_physics_and_the_truth_lives_in_truth(simulated):
+    run = simulated.original("triangle", 150.0, **SHORT_TRIANGLE)
     doc = tomllib.loads((run / "run.toml").read_text())
     assert "simulation" not in doc and doc["simulated"] is True
     assert sorted(p.name for p in (run / "truth").iterdir()) == ["simulation.toml", "truth.parquet"]
@@ -213,11 +215,10 @@ def test_a_simulated_run_toml_has_no_physics_and_the_truth_lives_in_truth(tmp_pa
     assert "simulation" not in read_run_toml(run).raw
 
 
-def test_an_old_run_folder_is_read_with_a_deprecation_note(tmp_path, capsys):
+def test_an_old_run_folder_is_read_with_a_deprecation_note(simulated, tmp_path, capsys):
     """Old layout: truth.parquet at the top, [simulation] in run.toml. Scoring finds the truth where
     it was; estimators no longer see the physics."""
-    spec = single_path_spec("triangle", 150.0, seed=3, overrides={"path": {"standstill_end_s": 0.2}})
-    run = simulate_campaign(spec, tmp_path / "c")[0]
+    run = simulated.copy(tmp_path, "triangle", 150.0, **SHORT_TRIANGLE)
     shutil.move(RunDir(run).truth, run / "truth.parquet")
     sim = tomllib.loads(RunDir(run).simulation_toml.read_text())["simulation"]
     shutil.rmtree(run / "truth")
@@ -229,3 +230,12 @@ def test_an_old_run_folder_is_read_with_a_deprecation_note(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "truth.parquet at the top of the run folder" in err and "[simulation] table" in err
     assert str(run / "run.toml") in err
+
+
+def test_the_sessions_simulated_runs_are_made_once_and_handed_out_as_copies(simulated, tmp_path):
+    first = simulated.original("triangle", 150.0, **SHORT_TRIANGLE)
+    assert simulated.original("triangle", 150.0, **SHORT_TRIANGLE) == first
+    copy = simulated.copy(tmp_path, "triangle", 150.0, **SHORT_TRIANGLE)
+    assert copy != first and (copy / "run.toml").read_bytes() == (first / "run.toml").read_bytes()
+    (copy / "run.toml").write_text("changed")
+    assert (first / "run.toml").read_text() != "changed"
