@@ -41,7 +41,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from fusionctl.core.registration import rigid_fit
-from fusionctl.core.timing import parabolic_peak, second_peak
+from fusionctl.core.timing.xcorr import parabolic_peak, second_peak
 
 STALE_TOLERANCE_M = 1e-7      # a repeat closer than this to the previous point is the same value
 JACKKNIFE_BLOCKS = 10

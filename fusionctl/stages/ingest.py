@@ -2,7 +2,7 @@
 
 ``ingest_run`` reads run.toml's ``[devices]`` (or, without it, finds the raw files and tells
 their formats from their content), reads and checks every device, writes the streams, maps
-them onto the robot controller's clock (``fusionctl.core.timing``) and writes the aligned
+them onto the robot controller's clock (``fusionctl.stages.align``) and writes the aligned
 tables and the uniform-grid views (``fusionctl.core.resample``). Everything is written into
 temporary folders that replace ``streams/``, ``aligned/`` and ``timing.json`` only when all
 of it succeeded: a failure leaves the run directory as it was.
@@ -34,6 +34,7 @@ import pyarrow.parquet as pq
 from fusionctl.config import config_hash, key_line
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.memory import release_free_memory
+from fusionctl.core.timing import DEVICE_STREAMS
 from fusionctl.errors import AlignmentError, ConfigError, DataError, unknown_choice
 from fusionctl.io import detect, schemas
 from fusionctl.io.atomic import RUN_LOCK, atomic_group, clean_temporaries, dir_lock
@@ -44,6 +45,7 @@ from fusionctl.io.stream import Stream
 from fusionctl.progress import Progress, say_to
 from fusionctl.rundir import DEFAULT_TOOL, DEVICE_NAMES, RunDir, RunInfo, read_run_toml
 from fusionctl.runinputs import resolve_robot, toml_text
+from fusionctl.stages.align import align_streams, fk_tcp_mismatch, parse_manual
 from fusionctl.stages.poses import DEVICE as POSE_DEVICE, ingest_pose_table
 
 DEFAULT_RATES = (100.0, 490.0, 500.0)
@@ -323,8 +325,6 @@ def _align_locked(rd: RunDir, info: RunInfo, kin, rates: tuple[float, ...],
 
 
 def _check_accept(streams) -> tuple[str, ...]:
-    from fusionctl.core.timing import DEVICE_STREAMS
-
     for name in streams:
         if name not in DEVICE_STREAMS:
             raise unknown_choice("stream in --accept-low-confidence", name, DEVICE_STREAMS)
@@ -387,8 +387,6 @@ def _check_rates(rates) -> tuple[float, ...]:
 def check_timing_table(info: RunInfo) -> None:
     """run.toml's [timing] keys and values, before any file is read: a ConfigError names
     run.toml, the line and the key ``timing.<key>``."""
-    from fusionctl.core.timing import parse_manual
-
     try:
         parse_manual(info.timing, list(DEVICE_NAMES))
     except ConfigError as exc:
@@ -402,7 +400,6 @@ def tool_warnings(info: RunInfo, kin, robot: pl.DataFrame) -> list[str]:
     """Warnings about the tool the run's FK uses: run.toml names none (the default is used), or
     FK of actual_q is more than TCP_WARN_M / TCP_WARN_DEG from the controller's actual_TCP_pose
     (``robot`` needs both), which a wrong tool file explains most often."""
-    from fusionctl.core.timing import fk_tcp_mismatch
     from fusionctl.robots import tool_file
 
     out = []
@@ -458,8 +455,6 @@ def _align_and_write(rd: RunDir, info: RunInfo, kin, tables: dict[str, pl.DataFr
                      result: IngestResult, say: Callable[[str], None], accept: tuple[str, ...] = ()) -> None:
     """Align ``tables`` (emptied on the way, to free memory), write aligned/, the views and
     timing.json into the temporary ``adir`` / ``tfile``."""
-    from fusionctl.core.timing import align_streams
-
     say(f"aligning clocks ({', '.join(sorted(tables))})")
     latency = _tracker_by_latency(info, kin, tables, result)
     aligned, timing = align_streams(tables, kin, manual=info.timing, accept=accept)
@@ -501,7 +496,6 @@ def _align_and_write(rd: RunDir, info: RunInfo, kin, tables: dict[str, pl.DataFr
 def _tracker_by_latency(info: RunInfo, kin, tables: dict[str, pl.DataFrame], result: IngestResult):
     """When the tracker is aligned by its latency (stages/tracker_latency.py): take it out of
     ``tables`` and return what ``align_tracker`` returns for it; else None."""
-    from fusionctl.core.timing import parse_manual
     from fusionctl.stages.tracker_latency import align_tracker, uses_latency
 
     if "tracker" not in tables:

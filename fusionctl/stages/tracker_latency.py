@@ -17,9 +17,10 @@ import polars as pl
 from threadpoolctl import threadpool_limits
 
 from fusionctl.core.latency import estimate_latency, stale_points
-from fusionctl.core.timing import ClockEstimate, TimingConfig, reference_motion
+from fusionctl.core.timing import ClockEstimate, TimingConfig
 from fusionctl.io.rosbag import strictly_increasing
 from fusionctl.io.schemas import column_family
+from fusionctl.stages.align import clock_json, reference_motion
 
 XYZ = column_family("tracker", "{i}")     # the SMR position columns (tracker frame, m)
 
@@ -76,7 +77,7 @@ def align_tracker(tracker: pl.DataFrame, robot: pl.DataFrame, kin, cfg: TimingCo
                 clock.offset_s = clock.drift_ppm = None
                 clock.reason = (f"{what}: not applied; set [timing] apply_low_confidence_latency = true to apply "
                                 f"it, or tracker_offset_s = {-est.latency_s:.4f} to set it by hand")
-    entry = clock.as_json()
+    entry = clock_json(clock)
     if clock.offset_s is None:
         return None, entry, warnings
     t_dev = est.t_retimed if est.t_retimed is not None else t_stamp

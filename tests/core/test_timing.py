@@ -19,12 +19,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
-from fusionctl.core.timing import (
-    ClockEstimate, TimingConfig, align_streams, estimate_clock, map_times_ns, mapping_error_s,
-    masked_xcorr,
-)
+from fusionctl.core.timing import ClockEstimate, TimingConfig, estimate_clock, map_times_ns, mapping_error_s, masked_xcorr
+from fusionctl.core.timing import reference as timing_reference
+from fusionctl.core.timing.refine import ClockProblem, KnotSpline, regressor_basis
 from fusionctl.errors import AlignmentError, ConfigError
 from fusionctl.robots import load_robot, load_tool
+from fusionctl.stages.align import align_streams, reference_motion
 
 R_DOWN = Rotation.from_rotvec([np.pi, 0.0, 0.0]).as_matrix()  # tool z pointing at the sheet
 FINE_DT = 1e-4
@@ -512,11 +512,9 @@ def test_clock_estimate_refuses_mapping_without_offset():
 
 # --- memory-lean internals: the same numbers as the straightforward computation --------------
 def test_knot_spline_equals_scipy_cubic_spline_to_the_bit():
-    """_KnotSpline keeps only the knot slopes and evaluates in blocks; it must give exactly
+    """KnotSpline keeps only the knot slopes and evaluates in blocks; it must give exactly
     CubicSpline's numbers (multi-column, uneven knots, beyond the ends, on the knots)."""
     from scipy.interpolate import CubicSpline
-
-    from fusionctl.core.timing import _KnotSpline
 
     rng = np.random.default_rng(12)
     # (with exactly 3 knots scipy solves a dense system whose last bits depend on the column count)
@@ -524,7 +522,7 @@ def test_knot_spline_equals_scipy_cubic_spline_to_the_bit():
               np.array([0.0, 0.5, 1.5, 1.6]), np.array([1.0, 2.0])):
         y = rng.normal(size=(x.size, 4)).cumsum(axis=0)
         at = np.concatenate([rng.uniform(x[0] - 0.05, x[-1] + 0.05, 3000), x, x[::-1]])
-        mine = _KnotSpline(x, y)
+        mine = KnotSpline(x, y)
         mine.BLOCK = 333                      # several blocks, one ending mid-way
         np.testing.assert_array_equal(mine(at), CubicSpline(x, y, axis=0)(at))
 
@@ -534,8 +532,6 @@ def test_problem_shares_spline_columns_and_predicts_as_the_stacked_spline():
     and the prediction equals CubicSpline of the stacked (M, C, K) array bit for bit."""
     from scipy.interpolate import CubicSpline
 
-    from fusionctl.core.timing import _Problem, _regressor_basis
-
     rng = np.random.default_rng(13)
     t_ref = 0.002 * np.arange(4000)
     s_ref = rng.normal(size=(t_ref.size, 3)).cumsum(axis=0)
@@ -544,10 +540,10 @@ def test_problem_shares_spline_columns_and_predicts_as_the_stacked_spline():
     t_dev = np.sort(rng.uniform(0.5, 7.5, 700))
     valid = np.ones(t_ref.size, bool)
     valid[-3:] = False                        # the prediction is filled linearly there
-    basis, cols = _regressor_basis(t_ref, s_ref, valid, extra)
+    basis, cols = regressor_basis(t_ref, s_ref, valid, extra)
     assert basis.shape[1] == 6               # 3 predictions + 3 regressors (they differ in the NaN rows)
     assert cols.tolist() == [[0, 1, 2], [3, 4, 2], [5, 4, 1]]
-    prob = _Problem(t_ref, basis, cols, t_dev, rng.normal(size=(700, 3)), np.ones(700, bool), 4.0, "gain")
+    prob = ClockProblem(t_ref, basis, cols, t_dev, rng.normal(size=(700, 3)), np.ones(700, bool), 4.0, "gain")
     filled = s_ref.copy()
     filled[-3:] = s_ref[-4]                   # np.interp holds the last valid value beyond it
     stacked = np.concatenate([filled[:, :, None], np.nan_to_num(extra)], axis=2)
@@ -560,8 +556,6 @@ def test_problem_shares_spline_columns_and_predicts_as_the_stacked_spline():
 
 def test_reference_motion_in_blocks_equals_one_block(kin, monkeypatch):
     """Poses are computed and interpolated block by block; any block size gives the same grid."""
-    import fusionctl.core.timing as timing
-
     motion = triangle(loops=1)
     streams, _ = cartesian_run(kin, motion, {}, seed=14)
     rpd = streams["robot"]
@@ -571,9 +565,9 @@ def test_reference_motion_in_blocks_equals_one_block(kin, monkeypatch):
     fk, _ = joint_space_run(kin)
     for robot in (rpd, fk["robot"]):
         base = int(robot["t_ns"].min())
-        whole = timing.reference_motion(robot, kin, base)
-        monkeypatch.setattr(timing, "POSE_BLOCK", 37)
-        pieces = timing.reference_motion(robot.sample(fraction=1.0, shuffle=True, seed=1), kin, base)
+        whole = reference_motion(robot, kin, base)
+        monkeypatch.setattr(timing_reference, "POSE_BLOCK", 37)
+        pieces = reference_motion(robot.sample(fraction=1.0, shuffle=True, seed=1), kin, base)
         monkeypatch.undo()
         for a, b in ((whole.t, pieces.t), (whole.p_tool, pieces.p_tool), (whole.R_tool, pieces.R_tool),
                      (whole.valid, pieces.valid)):

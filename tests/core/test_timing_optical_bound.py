@@ -25,7 +25,7 @@ from fusionctl.core.clock_bounds import (
     clock_bound, optical_clock_bound, optical_regressors, probability_all_within, sigma_needed,
 )
 from fusionctl.core.kinematics import RobotKinematics
-from fusionctl.core.timing import TimingConfig, estimate_stream, mapping_error_s, reference_motion
+from fusionctl.core.timing import TimingConfig, mapping_error_s
 from fusionctl.io import detect
 from fusionctl.io.parquet import read_table
 from fusionctl.robots import load_robot, load_tool
@@ -33,6 +33,7 @@ from fusionctl.sim import simulate_campaign
 from fusionctl.sim.spec import single_path_spec
 from fusionctl.sim.truth import true_robot
 from fusionctl.rundir import RunDir
+from fusionctl.stages.align import estimate_stream, reference_motion
 
 TARGET_S = 5e-4
 REALISATIONS = 40
