@@ -3,7 +3,7 @@
 ``ingest_run`` reads run.toml's ``[devices]`` (or, without it, finds the raw files and tells
 their formats from their content), reads and checks every device, writes the streams, maps
 them onto the robot controller's clock (``fusionctl.stages.align``) and writes the aligned
-tables and the uniform-grid views (``fusionctl.core.resample``). Everything is written into
+tables and the uniform-grid views (``fusionctl.stages.views``). Everything is written into
 temporary folders that replace ``streams/``, ``aligned/`` and ``timing.json`` only when all
 of it succeeded: a failure leaves the run directory as it was.
 
@@ -47,6 +47,7 @@ from fusionctl.rundir import DEFAULT_TOOL, DEVICE_NAMES, RunDir, RunInfo, read_r
 from fusionctl.runinputs import resolve_robot, toml_text
 from fusionctl.stages.align import align_streams, fk_tcp_mismatch, parse_manual
 from fusionctl.stages.poses import DEVICE as POSE_DEVICE, ingest_pose_table
+from fusionctl.stages.views import TIME_COLUMNS, resample_methods, resample_views
 
 DEFAULT_RATES = (100.0, 490.0, 500.0)
 MAX_VIEW_RATE_HZ = 10_000.0      # the fastest clock of any device (Xsens SampleTimeFine ticks)
@@ -556,8 +557,6 @@ def _write_view(robot_path: Path, others: dict[str, pl.DataFrame], rate: float, 
     (memory). Each call sees the robot's full time span (the grid) and, through a helper
     column, the stream's full row validity, so the pieces equal the one-call result; they are
     joined on disk. The metadata gets ``methods``: the resampling method of every column."""
-    from fusionctl.core.resample import TIME_COLUMNS, resample_methods, resample_views
-
     helper = "_row_valid"
     grid = pl.read_parquet(robot_path, columns=["t_ns"])
     sources = {"robot": pl.scan_parquet(robot_path), **{n: df.lazy() for n, df in others.items()}}

@@ -9,9 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from fusionctl.core.resample import (
-    antialias_taps, column_method, coverage, resample_methods, resample_views, uniform_grid_ns,
-)
+from fusionctl.core.resample import antialias_taps, column_method, coverage, interp_cubic, segment_bounds, uniform_grid_ns
+from fusionctl.stages.views import resample_methods, resample_views, table_column_method
 
 ROBOT_HZ = 500.0
 
@@ -150,7 +149,8 @@ def test_rotation_vectors_are_slerped_through_pi():
     R_got = Rotation.from_rotvec(got).as_matrix()
     R_exp = Rotation.from_rotvec(ang(g)[:, None] * axis).as_matrix()
     assert np.abs(R_got - R_exp).max() < 1e-9
-    assert column_method("actual_TCP_pose_4", pl.Float64) == "rotvec"
+    assert table_column_method("actual_TCP_pose_4", pl.Float64) == "rotvec"
+    assert column_method("actual_TCP_pose_4", True) == "rotvec" and column_method("actual_TCP_pose_4", False) == "previous"
 
 
 def test_method_override_and_errors():
@@ -202,3 +202,17 @@ def test_no_value_inside_any_gap(cuts, rate):
         assert out["robot.actual_qd_0"].is_null().to_numpy()[inside].all()
     cov, _ = coverage(t, g, 1.5 * med)
     np.testing.assert_array_equal(~cov, out["robot.gap"].to_numpy())
+
+
+def test_array_primitives_interpolate_within_segments_and_never_across_a_gap():
+    """core.resample works on arrays alone: a cubic through each gap-free segment, and grid
+    points inside a gap stay untouched (the stage turns them into nulls)."""
+    ts = np.concatenate([np.arange(0.0, 1.0, 0.01), np.arange(1.5, 2.5, 0.01)])   # a 0.5 s gap
+    ys = ts ** 3
+    tg = np.arange(0.0, 2.49, 0.005)
+    cov, _ = coverage(ts, tg, 0.015)
+    out = np.full(tg.size, np.nan)
+    interp_cubic(ts, ys, tg, cov, segment_bounds(ts, 0.015), out)
+    gap = (tg > ts[99]) & (tg < ts[100])
+    assert gap.any() and not cov[gap].any() and np.isnan(out[gap]).all()
+    np.testing.assert_allclose(out[cov], tg[cov] ** 3, atol=1e-12)   # not-a-knot: exact for a cubic

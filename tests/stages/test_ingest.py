@@ -15,10 +15,10 @@ import pytest
 from click.testing import CliRunner
 
 from fusionctl.cli import cli
-from fusionctl.core.resample import resample_views
 from fusionctl.errors import ConfigError, DataError
 from fusionctl.io.parquet import read_metadata, read_table
 from fusionctl.stages import ingest as stage
+from fusionctl.stages.views import resample_views
 
 HERE = TESTS
 REAL = HERE / "fixtures" / "real"

@@ -127,7 +127,7 @@ def test_views_cover_every_stream(sim_run):
 
 def test_views_equal_one_resampling_call(sim_run):
     """The views are written a few columns at a time; they equal resampling everything at once."""
-    from fusionctl.core.resample import resample_views
+    from fusionctl.stages.views import resample_views
 
     run, _, _ = sim_run
     aligned = {p.stem: pl.read_parquet(p) for p in (run / "aligned").glob("*.parquet")

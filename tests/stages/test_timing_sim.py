@@ -21,12 +21,12 @@ from click.testing import CliRunner
 
 from fusionctl.cli import cli
 from fusionctl.core.kinematics import RobotKinematics
-from fusionctl.core.resample import resample_views
 from fusionctl.core.timing import mapping_error_s
 from fusionctl.io import detect
 from fusionctl.io.parquet import read_table
 from fusionctl.robots import load_robot, load_tool
 from fusionctl.rundir import RunDir
+from fusionctl.stages.views import resample_views
 from fusionctl.stages.align import align_streams
 
 pytestmark = pytest.mark.slow
