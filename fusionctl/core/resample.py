@@ -22,7 +22,6 @@ the tables are resampled by fusionctl.stages.views, which calls these primitives
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
 
 import numpy as np
 from scipy import signal

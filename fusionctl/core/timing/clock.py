@@ -168,7 +168,6 @@ def _seconds_to_ns(x: float) -> int:
     return int(whole) * 1_000_000_000 + int(round((x - whole) * 1e9))
 
 
-
 def match_confidence(correlation: float, peak: float, second: float) -> float:
     """How sure the fit is of having found the right offset (0..1): the correlation of fit and
     signal times the margin of the coarse peak over the best one outside its main lobe,

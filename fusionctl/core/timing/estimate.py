@@ -210,7 +210,6 @@ def _estimate_clock(t_ref: np.ndarray, t_dev: np.ndarray, signals: dict[str, np.
                          confidence, residual_s, int(np.count_nonzero(inl)), details=details)
 
 
-
 def _overlap_possible(ref: ReferenceMotion, t_dev: np.ndarray, max_offset: float, min_overlap: float) -> bool:
     # best overlap over offsets in [-max, max] is at the offset that centres the shorter span
     r0, r1, d0, d1 = ref.t[0], ref.t[-1], t_dev.min(), t_dev.max()

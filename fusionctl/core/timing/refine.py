@@ -236,7 +236,6 @@ def refine(problem: ClockProblem, offset0: float, drift0: float, *, fit_drift: b
     return np.array([offset0 + x[0] * 1e-3, drift0])
 
 
-
 def noise_scale(r: np.ndarray) -> tuple[float, float]:
     """Residual variance per element and the integrated autocorrelation time (samples, >= 1)."""
     r = r.reshape(r.shape[0], -1)
