@@ -686,3 +686,67 @@ def test_release_free_memory_returns_freed_heap_to_the_os():
     assert release_free_memory() is True
     assert before - rss_mb() > 180.0
     assert sum(a.size for a in kept) == 6 * (14_000_000 // 8)
+
+
+# --- the array-only core and the stage around it -------------------------------------------------
+def test_timing_core_imports_neither_polars_nor_config_io_or_jsonsafe():
+    """core/timing and core/resample work on arrays: importing them loads no table or config code."""
+    import subprocess
+    import sys
+
+    code = ("import sys, fusionctl.core.timing, fusionctl.core.resample, fusionctl.core.latency; "
+            "bad = [m for m in sys.modules if m == 'polars' or m.startswith(('polars.', 'fusionctl.io')) "
+            "or m in ('fusionctl.config', 'fusionctl.jsonsafe', 'fusionctl.rundir')]; print(bad)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_core_estimate_device_on_arrays_equals_the_stage_on_tables(kin):
+    """estimate_device (arrays + DeviceSignals) gives the stage's estimate_stream result bit for
+    bit; the signals hand their big arrays over (take_arrays) so that the fit can free them."""
+    from fusionctl.core.timing import estimate_device
+    from fusionctl.core.timing.signals import tracker_signals
+    from fusionctl.stages.align import clock_json, estimate_stream
+
+    motion = triangle(loops=2)
+    streams, truth = cartesian_run(kin, motion, _clocks(motion, {"tracker": (0.7, 50.0)}), seed=21)
+    robot, tracker = streams["robot"], streams["tracker"]
+    base = int(robot["t_ns"].min())
+    ref = reference_motion(robot, kin, base)
+    cfg = TimingConfig()
+    t_dev = (tracker["t_ns"].to_numpy() - base) * 1e-9
+    xyz = tracker.select("x", "y", "z").fill_null(np.nan).to_numpy()
+    sig = tracker_signals(ref, xyz, cfg, t_dev)
+    assert sig.nuisance == "rigid" and sig.s_dev.shape == (t_dev.size, 3)
+    est = estimate_device("tracker", t_dev, sig, ref, cfg)
+    assert sig.s_ref is None and sig.s_dev is None and sig.coarse_ref is None   # handed over
+    staged = estimate_stream("tracker", tracker, ref, kin, cfg)
+    assert json.dumps(clock_json(est), sort_keys=True) == json.dumps(clock_json(staged), sort_keys=True)
+    off, drift, epoch, td = truth["tracker"]
+    assert mapping_error_s(est.offset_s, est.drift_ppm, est.epoch_device_s, off, drift, epoch, td) < 2e-4
+
+
+def test_refine_converges_to_the_least_squares_minimum():
+    """The offset/drift fit (scipy least_squares) ends where the cost is smallest: moving the
+    solution by a hundredth of its own sigma, in offset or drift, only raises the cost."""
+    from fusionctl.core.timing.refine import ClockProblem, refine, regressor_basis
+
+    rng = np.random.default_rng(22)
+    t_ref = np.arange(0.0, 20.0, 0.002)
+    s_ref = np.interp(t_ref, np.arange(0.0, 20.5, 0.25), rng.normal(size=82))[:, None]
+    t_dev = np.arange(0.5, 19.5, 0.01)
+    truth_off, truth_drift, epoch = 0.0123, 40.0, 10.0
+    y = 2.0 * np.interp(t_dev + truth_off + truth_drift * 1e-6 * (t_dev - epoch), t_ref, s_ref[:, 0]) + 0.3
+    y = (y + rng.normal(0.0, 0.01, t_dev.size))[:, None]
+    basis, cols = regressor_basis(t_ref, s_ref, np.ones(t_ref.size, bool), None)
+    prob = ClockProblem(t_ref, basis, cols, t_dev, y, np.ones(t_dev.size, bool), epoch, "gain")
+    x = refine(prob, 0.010, 0.0, fit_drift=True, max_drift_ppm=1000.0)
+    assert x[0] == pytest.approx(truth_off, abs=2e-4) and x[1] == pytest.approx(truth_drift, abs=30.0)
+
+    def cost(o, d):
+        r = prob.residual(o, d)
+        return float((r * r).sum())
+
+    best = cost(*x)
+    for do, dd in ((1e-7, 0.0), (-1e-7, 0.0), (0.0, 0.05), (0.0, -0.05)):
+        assert cost(x[0] + do, x[1] + dd) > best
