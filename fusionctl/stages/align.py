@@ -23,13 +23,15 @@ from threadpoolctl import threadpool_limits
 from fusionctl.config import build_config
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.memory import release_free_memory
-from fusionctl.core.timing import (
-    DEVICE_STREAMS, REFERENCE, UNCERTAINTY_TARGET_S, ClockEstimate, DeviceSignals, ReferenceMotion, TimingConfig,
-    estimate_device, map_times_ns, match_confidence,
+from fusionctl.core.timing.clock import (
+    DEVICE_STREAMS, REFERENCE, UNCERTAINTY_TARGET_S, ClockEstimate, TimingConfig, map_times_ns, match_confidence,
 )
-from fusionctl.core.timing.reference import fk_tcp_offset, poses_on_grid, rpd_poses, tcp_correction, tool_frames
+from fusionctl.core.timing.estimate import estimate_device
+from fusionctl.core.timing.reference import (
+    ReferenceMotion, fk_tcp_offset, poses_on_grid, rpd_poses, tcp_correction, tool_frames,
+)
 from fusionctl.core.timing.signals import (
-    imu_acc_signals, imu_gyro_signals, imu_orientation_signals, optical_signals, tracker_signals,
+    DeviceSignals, imu_acc_signals, imu_gyro_signals, imu_orientation_signals, optical_signals, tracker_signals,
 )
 from fusionctl.errors import AlignmentError, ConfigError, nearest
 from fusionctl.jsonsafe import json_safe

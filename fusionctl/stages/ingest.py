@@ -34,7 +34,7 @@ import pyarrow.parquet as pq
 from fusionctl.config import config_hash, key_line
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.memory import release_free_memory
-from fusionctl.core.timing import DEVICE_STREAMS
+from fusionctl.core.timing.clock import DEVICE_STREAMS
 from fusionctl.errors import AlignmentError, ConfigError, DataError, unknown_choice
 from fusionctl.io import detect, schemas
 from fusionctl.io.atomic import RUN_LOCK, atomic_group, clean_temporaries, dir_lock

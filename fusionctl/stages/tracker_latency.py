@@ -17,7 +17,7 @@ import polars as pl
 from threadpoolctl import threadpool_limits
 
 from fusionctl.core.latency import estimate_latency, stale_points
-from fusionctl.core.timing import ClockEstimate, TimingConfig
+from fusionctl.core.timing.clock import ClockEstimate, TimingConfig
 from fusionctl.io.rosbag import strictly_increasing
 from fusionctl.io.schemas import column_family
 from fusionctl.stages.align import clock_json, reference_motion

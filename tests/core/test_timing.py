@@ -19,9 +19,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
-from fusionctl.core.timing import ClockEstimate, TimingConfig, estimate_clock, map_times_ns, mapping_error_s, masked_xcorr
-from fusionctl.core.timing import reference as timing_reference
+import fusionctl.core.timing.reference as timing_reference
+from fusionctl.core.timing.clock import ClockEstimate, TimingConfig, map_times_ns, mapping_error_s
+from fusionctl.core.timing.estimate import estimate_clock
 from fusionctl.core.timing.refine import ClockProblem, KnotSpline, regressor_basis
+from fusionctl.core.timing.xcorr import masked_xcorr
 from fusionctl.errors import AlignmentError, ConfigError
 from fusionctl.robots import load_robot, load_tool
 from fusionctl.stages.align import align_streams, reference_motion
@@ -704,7 +706,7 @@ def test_timing_core_imports_neither_polars_nor_config_io_or_jsonsafe():
 def test_core_estimate_device_on_arrays_equals_the_stage_on_tables(kin):
     """estimate_device (arrays + DeviceSignals) gives the stage's estimate_stream result bit for
     bit; the signals hand their big arrays over (take_arrays) so that the fit can free them."""
-    from fusionctl.core.timing import estimate_device
+    from fusionctl.core.timing.estimate import estimate_device
     from fusionctl.core.timing.signals import tracker_signals
     from fusionctl.stages.align import clock_json, estimate_stream
 

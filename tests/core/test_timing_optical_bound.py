@@ -25,7 +25,7 @@ from fusionctl.core.clock_bounds import (
     clock_bound, optical_clock_bound, optical_regressors, probability_all_within, sigma_needed,
 )
 from fusionctl.core.kinematics import RobotKinematics
-from fusionctl.core.timing import TimingConfig, mapping_error_s
+from fusionctl.core.timing.clock import TimingConfig, mapping_error_s
 from fusionctl.io import detect
 from fusionctl.io.parquet import read_table
 from fusionctl.robots import load_robot, load_tool

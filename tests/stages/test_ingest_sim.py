@@ -11,7 +11,7 @@ from tests.support.slow import slow_setup
 from click.testing import CliRunner
 
 from fusionctl.cli import cli
-from fusionctl.core.timing import mapping_error_s
+from fusionctl.core.timing.clock import mapping_error_s
 from fusionctl.io.parquet import read_metadata, read_table
 from fusionctl.rundir import RunDir
 

@@ -21,7 +21,7 @@ from click.testing import CliRunner
 
 from fusionctl.cli import cli
 from fusionctl.core.kinematics import RobotKinematics
-from fusionctl.core.timing import mapping_error_s
+from fusionctl.core.timing.clock import mapping_error_s
 from fusionctl.io import detect
 from fusionctl.io.parquet import read_table
 from fusionctl.robots import load_robot, load_tool
