@@ -256,7 +256,7 @@ def estimate_stream(stream: str, df: pl.DataFrame, ref: ReferenceMotion, kin: Ro
                     cfg: TimingConfig, *, drift_ppm: float | None = None,
                     epoch_device_s: float | None = None) -> ClockEstimate:
     """The clock of one device table (imu, optical, tracker) against the reference motion
-    (``fusionctl.core.timing.estimate_device``; ``epoch_device_s`` in absolute device s)."""
+    (``fusionctl.core.timing.estimate.estimate_device``; ``epoch_device_s`` in absolute device s)."""
     t_dev = _device_times(df, ref.base_ns, stream)
     sig = device_signals(stream, df, ref, kin, cfg, t_dev)
     return estimate_device(stream, t_dev, sig, ref, cfg, drift_ppm=drift_ppm, epoch_device_s=epoch_device_s)
