@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import json
 import re
-import shutil
 import stat
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -28,8 +27,6 @@ from typing import Any
 
 import numpy as np
 import polars as pl
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 from fusionctl.config import config_hash, key_line
 from fusionctl.core.kinematics import RobotKinematics
@@ -40,21 +37,19 @@ from fusionctl.io import detect, schemas
 from fusionctl.io.atomic import RUN_LOCK, atomic_group, clean_temporaries, dir_lock
 from fusionctl.io.digest import sha256_of
 from fusionctl.io.outputs import check_output
-from fusionctl.io.parquet import read_metadata, read_table, sink_table, write_batches, write_table
+from fusionctl.io.parquet import read_metadata, read_table, sink_table, write_table
 from fusionctl.io.stream import Stream
 from fusionctl.progress import Progress, say_to
 from fusionctl.rundir import DEFAULT_TOOL, DEVICE_NAMES, RunDir, RunInfo, read_run_toml
 from fusionctl.runinputs import resolve_robot, toml_text
 from fusionctl.stages.align import align_streams, fk_tcp_mismatch, parse_manual
 from fusionctl.stages.poses import DEVICE as POSE_DEVICE, ingest_pose_table
-from fusionctl.stages.views import TIME_COLUMNS, resample_methods, resample_views
+from fusionctl.stages.views import write_view
 
 DEFAULT_RATES = (100.0, 490.0, 500.0)
 MAX_VIEW_RATE_HZ = 10_000.0      # the fastest clock of any device (Xsens SampleTimeFine ticks)
 TCP_WARN_M = 0.005               # FK vs actual_TCP_pose: real controllers agree with nominal FK to 1-2 mm
 TCP_WARN_DEG = 2.0
-VIEW_GROUP_COLUMNS = 6           # columns resampled per call: one vector field (memory ~ rows x this)
-VIEW_ROW_GROUP = 1 << 16         # rows per row group when the resampled pieces are joined
 _ALIGN_ROBOT = re.compile(r"^(t_ns|actual_q_\d|actual_TCP_pose_\d)$")   # what the clock estimation uses
 
 
@@ -486,7 +481,7 @@ def _align_and_write(rd: RunDir, info: RunInfo, kin, tables: dict[str, pl.DataFr
     for rate in rates:
         path = adir / f"{view_name(rate)}.parquet"
         say(f"resampling at {rate:g} Hz")
-        _write_view(adir / "robot.parquet", small, rate, path, metadata={
+        write_view(adir / "robot.parquet", small, rate, path, metadata={
             "rate_hz": rate,
             "source_sha256": {k: v for n in sorted([*small, "robot"]) for k, v in sources[n].items()},
             "config_hash": config_hash({"rate_hz": rate, "timing": info.timing})})
@@ -517,93 +512,6 @@ def _write_aligned_robot(stream: Path, aligned_subset: pl.DataFrame, dest: Path,
     cols = lf.collect_schema().names()
     lf = lf.select("t_ns", pl.col("t_ns").alias("t_device_ns"), *[c for c in cols if c != "t_ns"])
     sink_table(lf, dest, schema="robot", metadata=metadata)
-
-
-def _column_groups(columns: list[str], size: int) -> list[list[str]]:
-    """Robot columns in groups of about ``size``, a vector field (name_0..5) never split."""
-    groups: list[list[str]] = [[]]
-    family = None
-    for c in columns:
-        fam = re.sub(r"_\d+$", "", c)
-        if len(groups[-1]) >= size and fam != family:
-            groups.append([])
-        groups[-1].append(c)
-        family = fam
-    return [g for g in groups if g]
-
-
-def _row_valid(lf: pl.LazyFrame, columns: list[str]) -> np.ndarray | None:
-    """Rows where every column that has any data has data (what resample_views calls the
-    stream being present), over all of a stream's columns; None when every row is."""
-    schema = lf.collect_schema()
-
-    def ok(c: str) -> pl.Expr:
-        e = pl.col(c).is_not_null()
-        return e & pl.col(c).is_finite().fill_null(False) if schema[c].is_float() else e
-
-    if not columns:
-        return None
-    anyv = lf.select([ok(c).any().alias(c) for c in columns]).collect().row(0)
-    informative = [c for c, a in zip(columns, anyv) if a]
-    if not informative:
-        return None
-    valid = lf.select(pl.all_horizontal([ok(c) for c in informative])).collect().to_series().to_numpy()
-    return None if valid.all() else valid
-
-
-def _write_view(robot_path: Path, others: dict[str, pl.DataFrame], rate: float, dest: Path,
-                metadata: dict) -> None:
-    """aligned/resampled_<rate>hz.parquet, resampled a few columns of one stream at a time
-    (memory). Each call sees the robot's full time span (the grid) and, through a helper
-    column, the stream's full row validity, so the pieces equal the one-call result; they are
-    joined on disk. The metadata gets ``methods``: the resampling method of every column."""
-    helper = "_row_valid"
-    grid = pl.read_parquet(robot_path, columns=["t_ns"])
-    sources = {"robot": pl.scan_parquet(robot_path), **{n: df.lazy() for n, df in others.items()}}
-    order = sorted(sources, key=lambda s: (s != "robot", s))      # as resample_views orders them
-    methods: dict[str, str] = {}
-    parts: list[Path] = []
-    columns: list[str] = ["t_ns"]
-    tmp = dest.parent / f".tmp-{dest.stem}.parts"
-    tmp.mkdir()
-    try:
-        for stream in order:
-            lf = sources[stream]
-            cols = [c for c in lf.collect_schema().names() if c not in TIME_COLUMNS]
-            valid = _row_valid(lf, cols)
-            for i, group in enumerate(_column_groups(cols, VIEW_GROUP_COLUMNS) or [[]]):
-                frame = lf.select("t_ns", *group).collect()
-                if valid is not None:
-                    frame = frame.with_columns(pl.Series(helper, np.where(valid, 1.0, np.nan)))
-                streams = {"robot": frame} if stream == "robot" else {"robot": grid, stream: frame}
-                view = resample_views(streams, rate)
-                methods.update({k: m for k, m in resample_methods({stream: frame}, rate).items()
-                                if k != f"{stream}.{helper}"})
-                keep = [f"{stream}.{c}" for c in group] + ([f"{stream}.gap"] if i == 0 else [])
-                if not parts:
-                    keep = ["t_ns", *keep]
-                parts.append(tmp / f"{len(parts)}.parquet")
-                pq.write_table(view.select(keep).to_arrow(), parts[-1], row_group_size=VIEW_ROW_GROUP,
-                               compression="none", write_statistics=False)
-                columns += [c for c in keep if c != "t_ns"]
-                del frame, view
-                release_free_memory()
-        ordered = ["t_ns"]
-        for stream in order:        # each stream's columns in order, then its gap flag
-            ordered += [c for c in columns if c.startswith(f"{stream}.") and c != f"{stream}.gap"]
-            ordered.append(f"{stream}.gap")
-        files = [pq.ParquetFile(p) for p in parts]
-
-        def joined():     # row group by row group: the memory of one group of every part
-            for i in range(files[0].num_row_groups):
-                pieces = [f.read_row_group(i) for f in files]
-                cols = {n: c for t in pieces for n, c in zip(t.column_names, t.columns)}
-                yield pa.table({n: cols[n] for n in ordered})
-
-        write_batches(joined(), dest, schema="resampled",
-                      metadata={**metadata, "methods": dict(sorted(methods.items()))})
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _warn(result: IngestResult) -> None:

@@ -2,23 +2,32 @@
 
 ``resample_views(aligned, rate_hz)`` turns the aligned tables into arrays, resamples every
 column with the method fit for what it holds (fusionctl.core.resample documents the methods
-and the gap rule) and builds the view table; ``resample_methods`` lists the methods. No
-file I/O (fusionctl.stages.ingest writes the views).
+and the gap rule) and builds the view table; ``resample_methods`` lists the methods.
+``write_view`` writes one view file a few columns at a time (memory), as ingest and align do.
 """
 
 from __future__ import annotations
 
+import re
+import shutil
 from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from fusionctl.core.resample import (
     GAP_FACTOR, METHODS, ROTVEC_COLUMN, antialias_taps, column_method, coverage, interp_antialias, interp_cubic,
     median_period, rotvec_slerp, segment_bounds, uniform_grid_ns,
 )
+from fusionctl.core.memory import release_free_memory
+from fusionctl.io.parquet import write_batches
 
 TIME_COLUMNS = ("t_ns", "t_device_ns")
+VIEW_GROUP_COLUMNS = 6           # columns resampled per call: one vector field (memory ~ rows x this)
+VIEW_ROW_GROUP = 1 << 16         # rows per row group when the resampled pieces are joined
 
 
 def table_column_method(name: str, dtype: pl.DataType) -> str:
@@ -170,3 +179,90 @@ def resample_views(aligned: dict[str, pl.DataFrame], rate_hz: float, *,
             continue
         columns.update(_resample_stream(stream, df, grid, float(rate_hz), dict(methods or {})))
     return pl.DataFrame(columns)
+
+
+def column_groups(columns: list[str], size: int) -> list[list[str]]:
+    """Robot columns in groups of about ``size``, a vector field (name_0..5) never split."""
+    groups: list[list[str]] = [[]]
+    family = None
+    for c in columns:
+        fam = re.sub(r"_\d+$", "", c)
+        if len(groups[-1]) >= size and fam != family:
+            groups.append([])
+        groups[-1].append(c)
+        family = fam
+    return [g for g in groups if g]
+
+
+def _row_valid(lf: pl.LazyFrame, columns: list[str]) -> np.ndarray | None:
+    """Rows where every column that has any data has data (what resample_views calls the
+    stream being present), over all of a stream's columns; None when every row is."""
+    schema = lf.collect_schema()
+
+    def ok(c: str) -> pl.Expr:
+        e = pl.col(c).is_not_null()
+        return e & pl.col(c).is_finite().fill_null(False) if schema[c].is_float() else e
+
+    if not columns:
+        return None
+    anyv = lf.select([ok(c).any().alias(c) for c in columns]).collect().row(0)
+    informative = [c for c, a in zip(columns, anyv) if a]
+    if not informative:
+        return None
+    valid = lf.select(pl.all_horizontal([ok(c) for c in informative])).collect().to_series().to_numpy()
+    return None if valid.all() else valid
+
+
+def write_view(robot_path: Path, others: dict[str, pl.DataFrame], rate: float, dest: Path,
+                metadata: dict) -> None:
+    """aligned/resampled_<rate>hz.parquet, resampled a few columns of one stream at a time
+    (memory). Each call sees the robot's full time span (the grid) and, through a helper
+    column, the stream's full row validity, so the pieces equal the one-call result; they are
+    joined on disk. The metadata gets ``methods``: the resampling method of every column."""
+    helper = "_row_valid"
+    grid = pl.read_parquet(robot_path, columns=["t_ns"])
+    sources = {"robot": pl.scan_parquet(robot_path), **{n: df.lazy() for n, df in others.items()}}
+    order = sorted(sources, key=lambda s: (s != "robot", s))      # as resample_views orders them
+    methods: dict[str, str] = {}
+    parts: list[Path] = []
+    columns: list[str] = ["t_ns"]
+    tmp = dest.parent / f".tmp-{dest.stem}.parts"
+    tmp.mkdir()
+    try:
+        for stream in order:
+            lf = sources[stream]
+            cols = [c for c in lf.collect_schema().names() if c not in TIME_COLUMNS]
+            valid = _row_valid(lf, cols)
+            for i, group in enumerate(column_groups(cols, VIEW_GROUP_COLUMNS) or [[]]):
+                frame = lf.select("t_ns", *group).collect()
+                if valid is not None:
+                    frame = frame.with_columns(pl.Series(helper, np.where(valid, 1.0, np.nan)))
+                streams = {"robot": frame} if stream == "robot" else {"robot": grid, stream: frame}
+                view = resample_views(streams, rate)
+                methods.update({k: m for k, m in resample_methods({stream: frame}, rate).items()
+                                if k != f"{stream}.{helper}"})
+                keep = [f"{stream}.{c}" for c in group] + ([f"{stream}.gap"] if i == 0 else [])
+                if not parts:
+                    keep = ["t_ns", *keep]
+                parts.append(tmp / f"{len(parts)}.parquet")
+                pq.write_table(view.select(keep).to_arrow(), parts[-1], row_group_size=VIEW_ROW_GROUP,
+                               compression="none", write_statistics=False)
+                columns += [c for c in keep if c != "t_ns"]
+                del frame, view
+                release_free_memory()
+        ordered = ["t_ns"]
+        for stream in order:        # each stream's columns in order, then its gap flag
+            ordered += [c for c in columns if c.startswith(f"{stream}.") and c != f"{stream}.gap"]
+            ordered.append(f"{stream}.gap")
+        files = [pq.ParquetFile(p) for p in parts]
+
+        def joined():     # row group by row group: the memory of one group of every part
+            for i in range(files[0].num_row_groups):
+                pieces = [f.read_row_group(i) for f in files]
+                cols = {n: c for t in pieces for n, c in zip(t.column_names, t.columns)}
+                yield pa.table({n: cols[n] for n in ordered})
+
+        write_batches(joined(), dest, schema="resampled",
+                      metadata={**metadata, "methods": dict(sorted(methods.items()))})
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -18,6 +18,7 @@ from fusionctl.cli import cli
 from fusionctl.errors import ConfigError, DataError
 from fusionctl.io.parquet import read_metadata, read_table
 from fusionctl.stages import ingest as stage
+from fusionctl.stages import views
 from fusionctl.stages.views import resample_views
 
 HERE = TESTS
@@ -314,7 +315,7 @@ def test_views_in_column_groups_equal_one_resampling_call(tmp_path, monkeypatch)
     raw = tmp_path / "rtde.csv"
     raw.write_bytes(("\r\r\n".join([lines[0]] + [" ".join(r) for r in rows]) + "\r\r\n").encode())
     run = make_run(tmp_path / "r", {"robot": raw})
-    monkeypatch.setattr(stage, "VIEW_GROUP_COLUMNS", 7)
+    monkeypatch.setattr(views, "VIEW_GROUP_COLUMNS", 7)
     stage.ingest_run(run, rates=(100.0, 500.0))
     robot = pl.read_parquet(run / "aligned" / "robot.parquet")
     for rate in (100, 500):
@@ -323,12 +324,12 @@ def test_views_in_column_groups_equal_one_resampling_call(tmp_path, monkeypatch)
         assert mine.columns == one.columns
         assert mine.equals(one)
         assert mine["robot.gap"].any() and mine["robot.actual_q_0"].null_count() > 0
-    assert len(stage._column_groups([c for c in robot.columns if c not in ("t_ns", "t_device_ns")], 7)) > 10
+    assert len(views.column_groups([c for c in robot.columns if c not in ("t_ns", "t_device_ns")], 7)) > 10
 
 
 def test_column_groups_keep_vectors_together():
     cols = ["a_0", "a_1", "a_2", "b", "c_0", "c_1", "c_2", "c_3", "c_4", "c_5", "d"]
-    groups = stage._column_groups(cols, 4)
+    groups = views.column_groups(cols, 4)
     assert groups == [["a_0", "a_1", "a_2", "b"], ["c_0", "c_1", "c_2", "c_3", "c_4", "c_5"], ["d"]]
     assert sum(groups, []) == cols
 
