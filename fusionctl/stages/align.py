@@ -34,11 +34,12 @@ from fusionctl.core.timing.signals import (
     DeviceSignals, imu_acc_signals, imu_gyro_signals, imu_orientation_signals, optical_signals, tracker_signals,
 )
 from fusionctl.errors import AlignmentError, ConfigError, nearest
+from fusionctl.io.schemas import column_family
 from fusionctl.jsonsafe import json_safe
 
-RPD_COLUMNS = tuple(f"actual_TCP_pose_{i}" for i in range(6))   # UR RTDE: TCP position (m), rotation vector
-Q_COLUMNS = tuple(f"actual_q_{i}" for i in range(6))            # UR RTDE: joint angles (rad)
-TRACKER_COLUMNS = ("x", "y", "z")
+RPD_COLUMNS = column_family("robot", "actual_TCP_pose_{i}")   # UR RTDE: TCP position (m), rotation vector (rad)
+Q_COLUMNS = column_family("robot", "actual_q_{i}")            # UR RTDE: joint angles (rad)
+TRACKER_COLUMNS = column_family("tracker", "{i}")             # SMR position, tracker frame (m)
 _OPTICAL_COLUMN = re.compile(r"^(velocity|distance)_(\d+)$")
 
 
