@@ -19,12 +19,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
-from fusionctl.core.timing import (
-    ClockEstimate, TimingConfig, align_streams, estimate_clock, map_times_ns, mapping_error_s,
-    masked_xcorr,
-)
+import fusionctl.core.timing.reference as timing_reference
+from fusionctl.core.timing.clock import ClockEstimate, TimingConfig, map_times_ns, mapping_error_s
+from fusionctl.core.timing.estimate import estimate_clock
+from fusionctl.core.timing.refine import ClockProblem, KnotSpline, regressor_basis
+from fusionctl.core.timing.xcorr import masked_xcorr
 from fusionctl.errors import AlignmentError, ConfigError
 from fusionctl.robots import load_robot, load_tool
+from fusionctl.stages.align import align_streams, reference_motion
 
 R_DOWN = Rotation.from_rotvec([np.pi, 0.0, 0.0]).as_matrix()  # tool z pointing at the sheet
 FINE_DT = 1e-4
@@ -512,11 +514,9 @@ def test_clock_estimate_refuses_mapping_without_offset():
 
 # --- memory-lean internals: the same numbers as the straightforward computation --------------
 def test_knot_spline_equals_scipy_cubic_spline_to_the_bit():
-    """_KnotSpline keeps only the knot slopes and evaluates in blocks; it must give exactly
+    """KnotSpline keeps only the knot slopes and evaluates in blocks; it must give exactly
     CubicSpline's numbers (multi-column, uneven knots, beyond the ends, on the knots)."""
     from scipy.interpolate import CubicSpline
-
-    from fusionctl.core.timing import _KnotSpline
 
     rng = np.random.default_rng(12)
     # (with exactly 3 knots scipy solves a dense system whose last bits depend on the column count)
@@ -524,7 +524,7 @@ def test_knot_spline_equals_scipy_cubic_spline_to_the_bit():
               np.array([0.0, 0.5, 1.5, 1.6]), np.array([1.0, 2.0])):
         y = rng.normal(size=(x.size, 4)).cumsum(axis=0)
         at = np.concatenate([rng.uniform(x[0] - 0.05, x[-1] + 0.05, 3000), x, x[::-1]])
-        mine = _KnotSpline(x, y)
+        mine = KnotSpline(x, y)
         mine.BLOCK = 333                      # several blocks, one ending mid-way
         np.testing.assert_array_equal(mine(at), CubicSpline(x, y, axis=0)(at))
 
@@ -534,8 +534,6 @@ def test_problem_shares_spline_columns_and_predicts_as_the_stacked_spline():
     and the prediction equals CubicSpline of the stacked (M, C, K) array bit for bit."""
     from scipy.interpolate import CubicSpline
 
-    from fusionctl.core.timing import _Problem, _regressor_basis
-
     rng = np.random.default_rng(13)
     t_ref = 0.002 * np.arange(4000)
     s_ref = rng.normal(size=(t_ref.size, 3)).cumsum(axis=0)
@@ -544,10 +542,10 @@ def test_problem_shares_spline_columns_and_predicts_as_the_stacked_spline():
     t_dev = np.sort(rng.uniform(0.5, 7.5, 700))
     valid = np.ones(t_ref.size, bool)
     valid[-3:] = False                        # the prediction is filled linearly there
-    basis, cols = _regressor_basis(t_ref, s_ref, valid, extra)
+    basis, cols = regressor_basis(t_ref, s_ref, valid, extra)
     assert basis.shape[1] == 6               # 3 predictions + 3 regressors (they differ in the NaN rows)
     assert cols.tolist() == [[0, 1, 2], [3, 4, 2], [5, 4, 1]]
-    prob = _Problem(t_ref, basis, cols, t_dev, rng.normal(size=(700, 3)), np.ones(700, bool), 4.0, "gain")
+    prob = ClockProblem(t_ref, basis, cols, t_dev, rng.normal(size=(700, 3)), np.ones(700, bool), 4.0, "gain")
     filled = s_ref.copy()
     filled[-3:] = s_ref[-4]                   # np.interp holds the last valid value beyond it
     stacked = np.concatenate([filled[:, :, None], np.nan_to_num(extra)], axis=2)
@@ -560,8 +558,6 @@ def test_problem_shares_spline_columns_and_predicts_as_the_stacked_spline():
 
 def test_reference_motion_in_blocks_equals_one_block(kin, monkeypatch):
     """Poses are computed and interpolated block by block; any block size gives the same grid."""
-    import fusionctl.core.timing as timing
-
     motion = triangle(loops=1)
     streams, _ = cartesian_run(kin, motion, {}, seed=14)
     rpd = streams["robot"]
@@ -571,9 +567,9 @@ def test_reference_motion_in_blocks_equals_one_block(kin, monkeypatch):
     fk, _ = joint_space_run(kin)
     for robot in (rpd, fk["robot"]):
         base = int(robot["t_ns"].min())
-        whole = timing.reference_motion(robot, kin, base)
-        monkeypatch.setattr(timing, "POSE_BLOCK", 37)
-        pieces = timing.reference_motion(robot.sample(fraction=1.0, shuffle=True, seed=1), kin, base)
+        whole = reference_motion(robot, kin, base)
+        monkeypatch.setattr(timing_reference, "POSE_BLOCK", 37)
+        pieces = reference_motion(robot.sample(fraction=1.0, shuffle=True, seed=1), kin, base)
         monkeypatch.undo()
         for a, b in ((whole.t, pieces.t), (whole.p_tool, pieces.p_tool), (whole.R_tool, pieces.R_tool),
                      (whole.valid, pieces.valid)):
@@ -692,3 +688,67 @@ def test_release_free_memory_returns_freed_heap_to_the_os():
     assert release_free_memory() is True
     assert before - rss_mb() > 180.0
     assert sum(a.size for a in kept) == 6 * (14_000_000 // 8)
+
+
+# --- the array-only core and the stage around it -------------------------------------------------
+def test_timing_core_imports_neither_polars_nor_config_io_or_jsonsafe():
+    """core/timing and core/resample work on arrays: importing them loads no table or config code."""
+    import subprocess
+    import sys
+
+    code = ("import sys, fusionctl.core.timing, fusionctl.core.resample, fusionctl.core.latency; "
+            "bad = [m for m in sys.modules if m == 'polars' or m.startswith(('polars.', 'fusionctl.io')) "
+            "or m in ('fusionctl.config', 'fusionctl.jsonsafe', 'fusionctl.rundir')]; print(bad)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_core_estimate_device_on_arrays_equals_the_stage_on_tables(kin):
+    """estimate_device (arrays + DeviceSignals) gives the stage's estimate_stream result bit for
+    bit; the signals hand their big arrays over (take_arrays) so that the fit can free them."""
+    from fusionctl.core.timing.estimate import estimate_device
+    from fusionctl.core.timing.signals import tracker_signals
+    from fusionctl.stages.align import clock_json, estimate_stream
+
+    motion = triangle(loops=2)
+    streams, truth = cartesian_run(kin, motion, _clocks(motion, {"tracker": (0.7, 50.0)}), seed=21)
+    robot, tracker = streams["robot"], streams["tracker"]
+    base = int(robot["t_ns"].min())
+    ref = reference_motion(robot, kin, base)
+    cfg = TimingConfig()
+    t_dev = (tracker["t_ns"].to_numpy() - base) * 1e-9
+    xyz = tracker.select("x", "y", "z").fill_null(np.nan).to_numpy()
+    sig = tracker_signals(ref, xyz, cfg, t_dev)
+    assert sig.nuisance == "rigid" and sig.s_dev.shape == (t_dev.size, 3)
+    est = estimate_device("tracker", t_dev, sig, ref, cfg)
+    assert sig.s_ref is None and sig.s_dev is None and sig.coarse_ref is None   # handed over
+    staged = estimate_stream("tracker", tracker, ref, kin, cfg)
+    assert json.dumps(clock_json(est), sort_keys=True) == json.dumps(clock_json(staged), sort_keys=True)
+    off, drift, epoch, td = truth["tracker"]
+    assert mapping_error_s(est.offset_s, est.drift_ppm, est.epoch_device_s, off, drift, epoch, td) < 2e-4
+
+
+def test_refine_converges_to_the_least_squares_minimum():
+    """The offset/drift fit ends where the cost is smallest: moving the
+    solution by a hundredth of its own sigma, in offset or drift, only raises the cost."""
+    from fusionctl.core.timing.refine import ClockProblem, refine, regressor_basis
+
+    rng = np.random.default_rng(22)
+    t_ref = np.arange(0.0, 20.0, 0.002)
+    s_ref = np.interp(t_ref, np.arange(0.0, 20.5, 0.25), rng.normal(size=82))[:, None]
+    t_dev = np.arange(0.5, 19.5, 0.01)
+    truth_off, truth_drift, epoch = 0.0123, 40.0, 10.0
+    y = 2.0 * np.interp(t_dev + truth_off + truth_drift * 1e-6 * (t_dev - epoch), t_ref, s_ref[:, 0]) + 0.3
+    y = (y + rng.normal(0.0, 0.01, t_dev.size))[:, None]
+    basis, cols = regressor_basis(t_ref, s_ref, np.ones(t_ref.size, bool), None)
+    prob = ClockProblem(t_ref, basis, cols, t_dev, y, np.ones(t_dev.size, bool), epoch, "gain")
+    x = refine(prob, 0.010, 0.0, fit_drift=True, max_drift_ppm=1000.0)
+    assert x[0] == pytest.approx(truth_off, abs=2e-4) and x[1] == pytest.approx(truth_drift, abs=30.0)
+
+    def cost(o, d):
+        r = prob.residual(o, d)
+        return float((r * r).sum())
+
+    best = cost(*x)
+    for do, dd in ((1e-7, 0.0), (-1e-7, 0.0), (0.0, 0.05), (0.0, -0.05)):
+        assert cost(x[0] + do, x[1] + dd) > best
