@@ -12,18 +12,9 @@ import numpy as np
 from scipy import signal
 from scipy.interpolate import CubicSpline
 
+from fusionctl.core.registration import rigid_fit
+
 BLOCK_S = 0.5  # s: residuals are taken as independent between blocks this long (uncertainty)
-
-
-def _kabsch(P: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation R and translation t minimising sum |Y - (R P + t)|^2."""
-    pm, ym = P.mean(axis=0), Y.mean(axis=0)
-    H = (P - pm).T @ (Y - ym)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, ym - R @ pm
-
 
 
 class KnotSpline:
@@ -146,7 +137,8 @@ class ClockProblem:
 
     def fit_nuisance(self, pred: np.ndarray, y: np.ndarray):
         if self.nuisance == "rigid":
-            return _kabsch(pred[:, :, 0], y)
+            T = rigid_fit(pred[:, :, 0], y)
+            return T[:3, :3], T[:3, 3]
         # per channel: y = sum_k coef_k * regressor_k + bias, by least squares
         coefs = np.zeros((self.channels, self.k + 1))
         for c in range(self.channels):
