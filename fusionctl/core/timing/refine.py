@@ -11,6 +11,7 @@ import math
 import numpy as np
 from scipy import signal
 from scipy.interpolate import CubicSpline
+from scipy.optimize import least_squares
 
 from fusionctl.core.registration import rigid_fit
 
@@ -166,43 +167,29 @@ class ClockProblem:
         return y - self.apply(pred, params)
 
 
-def _gauss_newton(fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, steps: np.ndarray,
-                  tol: np.ndarray, max_iter: int = 40) -> np.ndarray:
-    """Minimise |fun(x)|^2 for a few parameters: Levenberg-Marquardt with central differences.
+# Central-difference steps of the fit's Jacobian: 1 us in the offset, 0.01 ppm in the drift.
+# The residuals are a cubic spline of time with the nuisance refitted at every evaluation,
+# smooth at this scale; scipy's default relative steps (~1e-8 of x) would see the refit's noise.
+JACOBIAN_STEPS = (1e-3, 0.01)        # x units: ms, ppm
+TOLERANCE = 1e-15                     # least_squares' xtol, ftol and gtol: converged to rounding
 
-    ``steps`` are the finite-difference steps and ``tol`` the step sizes at which to stop,
-    per parameter; x stays within [lo, hi].
-    """
-    x = np.clip(np.asarray(x0, float), lo, hi)
-    r = fun(x)
-    cost = float(r @ r)
-    lam = 1e-3
-    for _ in range(max_iter):
-        J = np.empty((r.size, x.size))
+
+def _least_squares(fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """argmin |fun(x)|^2 within [lo, hi] (scipy's trust-region reflective method), with the
+    Jacobian by central differences of ``JACOBIAN_STEPS``."""
+    steps = np.asarray(JACOBIAN_STEPS[:x0.size])
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        cols = []
         for j in range(x.size):
             e = np.zeros(x.size)
             e[j] = steps[j]
-            J[:, j] = (fun(x + e) - fun(x - e)) / (2.0 * steps[j])
-        A = J.T @ J
-        g = J.T @ r
-        d = np.diag(A).copy()
-        d[d <= 0] = 1.0
-        while True:
-            step = np.linalg.solve(A + lam * np.diag(d), -g)
-            xn = np.clip(x + step, lo, hi)
-            rn = fun(xn)
-            cn = float(rn @ rn)
-            if cn <= cost:
-                break
-            lam *= 4.0
-            if lam > 1e10:
-                return x
-        moved = np.abs(xn - x)
-        x, r, cost = xn, rn, cn
-        lam = max(lam / 3.0, 1e-9)
-        if np.all(moved <= tol):
-            break
-    return x
+            cols.append((fun(x + e) - fun(x - e)) / (2.0 * steps[j]))
+        return np.column_stack(cols)
+
+    x0 = np.clip(np.asarray(x0, float), lo, hi)
+    return least_squares(fun, x0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
+                         xtol=TOLERANCE, ftol=TOLERANCE, gtol=TOLERANCE).x
 
 
 def refine(problem: ClockProblem, offset0: float, drift0: float, *, fit_drift: bool, max_drift_ppm: float,
@@ -216,15 +203,13 @@ def refine(problem: ClockProblem, offset0: float, drift0: float, *, fit_drift: b
         def fun(x):
             r = problem.residual(offset0 + x[0] * 1e-3, x[1], mask, fixed).ravel()
             return np.append(r, prior_weight * x[1]) if prior_weight > 0 else r
-        x = _gauss_newton(fun, np.array([0.0, drift0]), np.array([-span_ms, -max_drift_ppm]),
-                          np.array([span_ms, max_drift_ppm]), steps=np.array([1e-3, 0.01]),
-                          tol=np.array([1e-5, 1e-3]))
+        x = _least_squares(fun, np.array([0.0, drift0]), np.array([-span_ms, -max_drift_ppm]),
+                           np.array([span_ms, max_drift_ppm]))
         return np.array([offset0 + x[0] * 1e-3, x[1]])
 
     def fun1(x):
         return problem.residual(offset0 + x[0] * 1e-3, drift0, mask, fixed).ravel()
-    x = _gauss_newton(fun1, np.array([0.0]), np.array([-span_ms]), np.array([span_ms]),
-                      steps=np.array([1e-3]), tol=np.array([1e-5]))
+    x = _least_squares(fun1, np.array([0.0]), np.array([-span_ms]), np.array([span_ms]))
     return np.array([offset0 + x[0] * 1e-3, drift0])
 
 
