@@ -729,7 +729,7 @@ def test_core_estimate_device_on_arrays_equals_the_stage_on_tables(kin):
 
 
 def test_refine_converges_to_the_least_squares_minimum():
-    """The offset/drift fit ends where the cost is smallest: moving the
+    """The offset/drift fit (scipy least_squares) ends where the cost is smallest: moving the
     solution by a hundredth of its own sigma, in offset or drift, only raises the cost."""
     from fusionctl.core.timing.refine import ClockProblem, refine, regressor_basis
 
