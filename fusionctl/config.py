@@ -260,7 +260,7 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
         raise errors[0]
     if origin is typing.Literal:
         if value not in args:
-            raise ConfigError(f"{value!r} is not one of {', '.join(map(repr, args))} in {source}", key=key)
+            raise unknown_choice(key, str(value), [str(a) for a in args], key=key)
         return value
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):

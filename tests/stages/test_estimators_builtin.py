@@ -267,7 +267,7 @@ def test_fk_dynamic_deflection_adds_the_inertial_load(tmp_path):
         # (q_static - q_dynamic) / C = M q̈ + C q̇ (the gravity parts agree to C·∂g/∂q·Δq)
         np.testing.assert_allclose((qs[k] - qdyn[k]) / compliance, inertial, atol=2e-3 * np.abs(inertial).max() + 1e-3)
     assert np.abs(qs - qdyn)[inner].max() > 1e-6                     # the inertial part matters
-    with pytest.raises(ConfigError, match="'static', 'dynamic'"):
+    with pytest.raises(ConfigError, match="unknown deflection_model 'quasi'; valid choices: dynamic, static"):
         run_estimator(root, "fk", {"deflection_model": "quasi"}, label="bad")
 
 

@@ -98,7 +98,7 @@ def test_unknown_key_in_table_and_bad_choice(tmp_path):
     assert exc.key == "registration.mdoe" and "Did you mean 'mode'?" in str(exc) and exc.line == 11
     p = write(tmp_path, BASE + '\n[registration]\nmode = "everything"\n')
     exc = error_of(p)
-    assert exc.key == "registration.mode" and "'calibration-run'" in str(exc)
+    assert exc.key == "registration.mode" and "valid choices: calibration-run, leave-one-out, self" in str(exc)
 
 
 def test_estimator_entries_checked(tmp_path):
