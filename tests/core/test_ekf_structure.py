@@ -108,16 +108,43 @@ def test_expanded_joseph_update_equals_the_product_form(m, n, encoder):
     want_nis = (z - h) @ np.linalg.solve(S, z - h)
     nis = np.empty(1)
     x_new, P_new = x.copy(), P.copy()
-    assert _update(x_new, P_new, H, h, z, R, np.inf, nis, *_workspaces(n), False) == 1
+    assert _update(x_new, P_new, H, h, z, R, np.inf, nis, *_workspaces(n), False, encoder) == 1
     np.testing.assert_allclose(nis[0], want_nis, rtol=1e-10)
     np.testing.assert_allclose(x_new, want_x, rtol=1e-10, atol=1e-12 * np.abs(x).max())
     np.testing.assert_allclose(P_new, want_P, rtol=1e-9, atol=1e-9 * np.abs(want_P).max())
     assert np.array_equal(P_new, P_new.T)
     # beyond the gate: nothing applied, the NIS still reported
     x_new, P_new = x.copy(), P.copy()
-    assert _update(x_new, P_new, H, h, z, R, 0.5 * want_nis, nis, *_workspaces(n), False) == 0
+    assert _update(x_new, P_new, H, h, z, R, 0.5 * want_nis, nis, *_workspaces(n), False, encoder) == 0
     assert np.array_equal(x_new, x) and np.array_equal(P_new, P)
     np.testing.assert_allclose(nis[0], want_nis, rtol=1e-10)
+
+
+@pytest.mark.parametrize("n", [18, 33])
+def test_the_encoder_update_gives_the_bits_of_the_general_one(n):
+    """H = [I 0] through the unit innovation (HP = 0 + P, S = R + P) and through the general code."""
+    H = np.zeros((6, n))
+    H[:, :6] = np.eye(6)
+    R = np.diag(RNG.uniform(1e-10, 1e-8, 6))
+    for trial in range(20):
+        P = _spd(n)
+        if trial % 3 == 0:
+            P[2, 5] = P[5, 2] = 0.0        # exact zeros (and their signs) as the filter can have
+            P[1, 3] = P[3, 1] = -0.0
+        x = RNG.normal(size=n) * 0.01
+        h = x[:6].copy()
+        z = h + RNG.normal(size=6) * 1e-4
+        out = []
+        for unit in (False, True):
+            xn, Pn, nis = x.copy(), P.copy(), np.empty(1)
+            assert _update(xn, Pn, H, h, z, R, np.inf, nis, *_workspaces(n), True, unit) == 1
+            out.append((xn.tobytes(), Pn.tobytes(), nis.tobytes()))
+        assert out[0] == out[1]
+    for bad in (np.nan, np.inf):                 # a non-finite P[:6, :6]: S is refused by both
+        P = _spd(n)
+        P[0, 4] = P[4, 0] = bad
+        for unit in (False, True):
+            assert _update(x.copy(), P.copy(), H, h, z, R, np.inf, np.empty(1), *_workspaces(n), True, unit) == -1
 
 
 def test_link_state_and_jacobian_equal_the_link_map():

@@ -192,20 +192,26 @@ def run_ekf(meas: Measurements, kin: RobotKinematics, settings: EKFSettings | No
         x_rob, P_rob = rts_reference(pb, tr) if smooth else (tr.x_robot, tr.P_robot)
     else:
         tr = ekf_fast.run_fast(pb, kin, s, keep_all=smooth)
-        x_rob, P_rob = ekf_fast.rts_fast(pb, tr) if smooth else (tr.x_robot, tr.P_robot)
+        # without RTS the compiled loop keeps the link-side covariance itself (no (N, n, n) copy)
+        x_rob, P_rob = ekf_fast.rts_fast(pb, tr) if smooth else (tr.x_robot, None)
     return _result(pb, s, tr, x_rob, P_rob, backend)
 
 
-def _result(pb: Problem, s: EKFSettings, tr: Trace, x_rob: np.ndarray, P_rob: np.ndarray,
+def _result(pb: Problem, s: EKFSettings, tr: Trace, x_rob: np.ndarray, P_rob: np.ndarray | None,
             backend: str) -> EKFResult:
+    """The EKFResult of a run; ``P_rob`` None: the link-side covariance is the trace's ``P_link``."""
     N = pb.z_enc.shape[0]
     t = np.asarray(pb.ev_t[pb.ev_kind == SENSOR_ENCODER])
-    # link side q_l = q + delta and its covariance
+    # link side q_l = q + delta and its covariance (the fast loop sums P_link in the same order)
     q_link = x_rob[:, 0:6].copy()
-    P_link = P_rob[:, 0:6, 0:6].copy()
     if pb.layout.elastic:
         q_link += x_rob[:, 18:24]
-        P_link += P_rob[:, 18:24, 18:24] + P_rob[:, 0:6, 18:24] + P_rob[:, 18:24, 0:6]
+    if P_rob is None:
+        P_link = tr.P_link
+    else:
+        P_link = P_rob[:, 0:6, 0:6].copy()
+        if pb.layout.elastic:
+            P_link += P_rob[:, 18:24, 18:24] + P_rob[:, 0:6, 18:24] + P_rob[:, 18:24, 0:6]
     row = np.searchsorted(t, pb.ev_t, side="left")   # the robot row closing each event's interval
     nis, gated, updates = {}, {}, {}
     for kind, name in enumerate(SENSOR_NAMES):

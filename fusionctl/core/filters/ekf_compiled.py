@@ -583,6 +583,43 @@ def _innovation(P, H, R, m, hc, nh, HP, S, L):
 
 
 @_compiled(inline=True)
+def _innovation_unit(P, R, m, HP, S, L):
+    """:func:`_innovation` for H = [I 0] (the encoders: unit rows on the first m states).
+
+    The general code's sums over H's nonzero columns add exact zeros (products with H's 0
+    entries) besides one product with a 1, so HP = 0 + P[:m] and S = R + P[:m, :m] give the
+    same bits; a non-finite entry of P[:m, :m] (which turns the general S into NaN through
+    0 * inf) returns False, as the general code does.
+    """
+    n = P.shape[0]
+    for r in range(m):
+        for c in range(m):
+            if not np.isfinite(P[r, c]):
+                return False
+        for j in range(n):
+            HP[r, j] = 0.0 + P[r, j]
+    for r in range(m):
+        for r2 in range(r + 1):
+            acc = R[r, r2] + HP[r, r2]
+            S[r, r2] = acc
+            S[r2, r] = acc
+    for j in range(m):           # Cholesky S = L L^T
+        acc = S[j, j]
+        for k in range(j):
+            acc -= L[j, k] * L[j, k]
+        if not (acc > 0.0):
+            return False
+        d = np.sqrt(acc)
+        L[j, j] = d
+        for i in range(j + 1, m):
+            t = S[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+    return True
+
+
+@_compiled(inline=True)
 def _solve_lower(L, m, B, n):
     """B[:m, :n] <- L^-1 B by rows (forward substitution)."""
     for r in range(m):
@@ -635,8 +672,10 @@ def _joseph(P, m, HP, S, KT, DT):
 
 
 @_compiled
-def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force):
+def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, unit):
     """Gate and (when accepted, or ``force``) apply one update with H of m rows (m <= 6).
+
+    ``unit``: H is [I 0] (the encoders), the innovation by :func:`_innovation_unit`.
 
     HP = H P, S = HP H^T + R = L L^T over H's nonzero columns, NIS = |L^-1 y|^2, K^T =
     L^-T L^-1 HP, x += K y, and the Joseph form of :func:`_joseph`. Returns 1 applied, 0
@@ -645,9 +684,13 @@ def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force):
     """
     n = x.shape[0]
     m = h.shape[0]
-    nh = _nonzero_columns(H, m, hc)
-    if not _innovation(P, H, R, m, hc, nh, HP, S, L):
-        return -1
+    if unit:
+        if not _innovation_unit(P, R, m, HP, S, L):
+            return -1
+    else:
+        nh = _nonzero_columns(H, m, hc)
+        if not _innovation(P, H, R, m, hc, nh, HP, S, L):
+            return -1
     nis = 0.0
     for r in range(m):           # u = L^-1 y, NIS = |u|^2
         y[r] = z[r] - h[r]
@@ -927,7 +970,14 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
             process, jerk_psd, dyn_a0, dyn_aq, dyn_av, dyn_Q, i_delta, el_n0, el_m0, el_w2,
             el_zeta, el_c, el_psd, i_bias, bias_psd, max_rej,
             Rj, pj, Rf_opt, pf_opt, Rf_imu, pf_imu, gravity, sign,
-            keep_all, x_post, P_post, x_prior, P_prior, x_robot, P_robot, nis, accepted):
+            keep_all, x_post, P_post, x_prior, P_prior, x_robot, P_robot, P_link, nis, accepted):
+    """The fast back-end's event loop (``ekf_fast.run_fast`` prepares its arguments).
+
+    Writes x_robot (N, n) and P_link (N, 6, 6), the covariance of the link-side angles
+    q + delta (of q when rigid, i_delta < 0), at every robot row; with ``keep_all`` (the RTS
+    pass) also every event's prior and posterior and the full P_robot (N, n, n); otherwise
+    x_post, P_post, x_prior, P_prior and P_robot are not touched (pass (1, ...) arrays).
+    """
     n = x0.shape[0]
     E = ev_t.shape[0]
     k_os = Rf_opt.shape[0]
@@ -988,6 +1038,8 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
         kind = ev_kind[e]
         idx = ev_idx[e]
         kr = ev_robot[e]
+        kd = kr if process == PROCESS_DYNAMICS else 0   # rows of models not in use: one (unused)
+        kr = kr if i_delta >= 0 else 0
         dt = (ev_t[e] - t_prev) * 1e-9
         t_prev = ev_t[e]
         if dt > 0.0:
@@ -995,7 +1047,7 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
                 predict_jerk(x, P, dt, jerk_psd, i_delta, el_n0[kr], el_m0[kr], el_w2[kr], el_zeta,
                              el_c, el_psd, i_bias, bias_psd, T3, Qu3, A2, coef)
             else:
-                build_process(dt, n, process, jerk_psd, dyn_a0[kr], dyn_aq[kr], dyn_av[kr], dyn_Q[kr],
+                build_process(dt, n, process, jerk_psd, dyn_a0[kd], dyn_aq[kd], dyn_av[kd], dyn_Q[kd],
                               i_delta, el_n0[kr], el_m0[kr], el_w2[kr], el_zeta, el_c, el_psd,
                               i_bias, bias_psd, Phi, b, Q)
                 _predict(x, P, Phi, b, Q, cols, vals, nnz, xt, ws_M)
@@ -1009,7 +1061,7 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
                     h_enc[j] = x[j]
                 # the encoders are always applied (force): they anchor the state
                 status = _update(x, P, H_enc, h_enc, z_enc[idx], R_enc, gate[kind], nis1, hc,
-                                 ws_HP, ws_S, ws_L, ws_KT, ws_DT, ws_y, ws_u, True)
+                                 ws_HP, ws_S, ws_L, ws_KT, ws_DT, ws_y, ws_u, True, True)
         else:
             link_state(x, i_delta, el_n0[kr], el_m0[kr], el_w2[kr], el_zeta, el_c, xl)
             if kind == SENSOR_OPTICAL:   # velocities: the geometric Jacobian, no jets
@@ -1045,7 +1097,7 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
                     hm[r] += x[i_bias + r]
                     Hm[r, i_bias + r] += 1.0
             status = _update(x, P, Hm, hm, zm, Rm, gate[kind], nis1, hc,
-                             ws_HP, ws_S, ws_L, ws_KT, ws_DT, ws_y, ws_u, False)
+                             ws_HP, ws_S, ws_L, ws_KT, ws_DT, ws_y, ws_u, False, False)
         if status == -1:
             return BAD_S, e
         if status != 2:
@@ -1074,9 +1126,19 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
                 if not _is_pd(P, work):
                     return BAD_P, e
             x_robot[idx] = x
-            P_robot[idx] = P
-        x_post[e] = x
+            if i_delta < 0:
+                for a in range(6):
+                    for c in range(6):
+                        P_link[idx, a, c] = P[a, c]
+            else:   # P_qq + ((P_dd + P_qd) + P_dq), the order of numpy's sum in ekf._result
+                for a in range(6):
+                    for c in range(6):
+                        P_link[idx, a, c] = P[a, c] + ((P[i_delta + a, i_delta + c] + P[a, i_delta + c])
+                                                       + P[i_delta + a, c])
+            if keep_all:
+                P_robot[idx] = P
         if keep_all:
+            x_post[e] = x
             P_post[e] = P
     return OK, -1
 
@@ -1102,7 +1164,9 @@ def _rts(ev_t, ev_kind, ev_idx, ev_robot, process, jerk_psd, dyn_a0, dyn_aq, dyn
         if dt <= 0.0:
             continue
         kr = ev_robot[e]
-        build_process(dt, n, process, jerk_psd, dyn_a0[kr], dyn_aq[kr], dyn_av[kr], dyn_Q[kr],
+        kd = kr if process == PROCESS_DYNAMICS else 0   # as in _filter
+        kr = kr if i_delta >= 0 else 0
+        build_process(dt, n, process, jerk_psd, dyn_a0[kd], dyn_aq[kd], dyn_av[kd], dyn_Q[kd],
                       i_delta, el_n0[kr], el_m0[kr], el_w2[kr], el_zeta, el_c, el_psd,
                       i_bias, bias_psd, Phi, b, Q)
         Pf = P_post[e - 1]

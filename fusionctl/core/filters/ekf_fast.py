@@ -32,6 +32,7 @@ from fusionctl.core.filters.ekf_problem import (
     divergence_at,
 )
 from fusionctl.core.kinematics import RobotKinematics
+from fusionctl.core.robot import N_JOINTS
 
 _WHAT = {BAD_S: "innovation covariance not positive definite", NOT_FINITE: "state or covariance not finite",
          BAD_P: "covariance not positive definite"}
@@ -47,11 +48,13 @@ def run_fast(pb: Problem, kin: RobotKinematics, s: EKFSettings, keep_all: bool) 
     pf_opt = np.ascontiguousarray([chain.frames[f][1] for f in s.optical_frames]).reshape(-1, 3)
     Rf_imu, pf_imu = chain.frames[s.imu_frame]
     n, E, N = pb.n, pb.ev_t.size, pb.z_enc.shape[0]
-    trace = Trace(x_post=np.empty((E, n)), P_post=np.empty((E, n, n)) if keep_all else np.empty((1, n, n)),
-                  x_prior=np.empty((E, n)) if keep_all else np.empty((1, n)),
-                  P_prior=np.empty((E, n, n)) if keep_all else np.empty((1, n, n)),
-                  P_robot=np.empty((N, n, n)), x_robot=np.empty((N, n)),
-                  nis=np.full(E, np.nan), accepted=np.zeros(E, np.bool_))
+    # without RTS only the robot rows' state and link-side covariance are kept: the (1, ...)
+    # arrays are placeholders the compiled loop does not touch
+    full = (E, N) if keep_all else (1, 1)
+    trace = Trace(x_post=np.empty((full[0], n)), P_post=np.empty((full[0], n, n)),
+                  x_prior=np.empty((full[0], n)), P_prior=np.empty((full[0], n, n)),
+                  P_robot=np.empty((full[1], n, n)), x_robot=np.empty((N, n)),
+                  nis=np.full(E, np.nan), accepted=np.zeros(E, np.bool_), P_link=np.empty((N, N_JOINTS, N_JOINTS)))
     status, e = _filter(
         pb.ev_t, pb.ev_kind, pb.ev_idx, pb.ev_robot, pb.z_enc, np.ascontiguousarray(pb.z_opt),
         np.ascontiguousarray(pb.z_imu), pb.R_enc, pb.R_opt, pb.R_imu, pb.gate, pb.x0, pb.P0,
@@ -60,14 +63,14 @@ def run_fast(pb: Problem, kin: RobotKinematics, s: EKFSettings, keep_all: bool) 
         pb.max_rejections, chain.Rj, chain.pj, Rf_opt, pf_opt, np.ascontiguousarray(Rf_imu),
         np.ascontiguousarray(pf_imu), chain.gravity, float(s.optical_sign), keep_all,
         trace.x_post, trace.P_post, trace.x_prior, trace.P_prior, trace.x_robot, trace.P_robot,
-        trace.nis, trace.accepted)
+        trace.P_link, trace.nis, trace.accepted)
     if status == LOST:
         raise divergence_at(pb, e, f"the encoder innovations left the chi-square gate {pb.max_rejections} "
                                "times more often than not")
     if status != OK:
         raise divergence_at(pb, e, _WHAT[status])
     if not keep_all:
-        trace.P_post = trace.x_prior = trace.P_prior = None
+        trace.x_post = trace.P_post = trace.x_prior = trace.P_prior = trace.P_robot = None
     return trace
 
 

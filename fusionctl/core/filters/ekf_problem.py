@@ -9,6 +9,7 @@ loop) both run a ``Problem`` and return a ``Trace``. Units: SI, t_ns int64 ns.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -142,6 +143,8 @@ class Problem:
     P0: np.ndarray
     process: int
     jerk_psd: np.ndarray
+    # the dyn_* arrays have N rows with process "dynamics", else one (unused); el_* N rows
+    # when elastic, else one; index them with robot_rows()
     dyn_a0: np.ndarray        # (N, 6)   affine offset of the linearised D
     dyn_aq: np.ndarray        # (N, 6, 6)
     dyn_av: np.ndarray        # (N, 6, 6)
@@ -163,6 +166,12 @@ def _sorted_check(t: np.ndarray, name: str) -> None:
     if t.size > 1 and (np.diff(t) < 0).any():
         k = int(np.argmax(np.diff(t) < 0)) + 1
         raise DataError(f"{name} timestamps decrease at sample {k}", time_s=float(t[k]) * 1e-9)
+
+
+@lru_cache(maxsize=64)
+def _gate(p: float, m: int) -> float:
+    """The chi-square gate: the p quantile with m degrees of freedom (inf: no gating)."""
+    return np.inf if p >= 1.0 else float(chi2.ppf(p, m))
 
 
 def merge_events(meas: Measurements, settings: EKFSettings) -> tuple[np.ndarray, ...]:
@@ -213,20 +222,19 @@ def prepare(meas: Measurements, kin: RobotKinematics, s: EKFSettings) -> Problem
     z_opt[:, 0::2] = v                      # z components stay 0: planar motion pseudo-measurement
     R_opt = np.diag(np.tile([s.sigma_optical**2, s.sigma_optical_z**2], k_os))
 
-    def thr(p: float, m: int) -> float:
-        return np.inf if p >= 1.0 else float(chi2.ppf(p, m))
-
-    gate = np.array([thr(s.gate_probability, N_JOINTS), thr(s.gate_probability, 2 * k_os),
-                     thr(s.gate_probability, 3)])
+    gate = np.array([_gate(s.gate_probability, N_JOINTS), _gate(s.gate_probability, 2 * k_os),
+                     _gate(s.gate_probability, 3)])
     if not s.use_encoder:
         gate[SENSOR_ENCODER] = -1.0          # marks "no encoder updates"
 
     N = tr.size
     process = {"jerk": PROCESS_JERK, "dynamics": PROCESS_DYNAMICS}[s.process]
-    dyn_a0 = np.zeros((N, N_JOINTS))
-    dyn_aq = np.zeros((N, N_JOINTS, N_JOINTS))
-    dyn_av = np.zeros((N, N_JOINTS, N_JOINTS))
-    dyn_Q = np.zeros((N, N_JOINTS, N_JOINTS))
+    # the per-row arrays of a model not in use have one row (never read; see process_matrices)
+    Nd = N if process == PROCESS_DYNAMICS else 1
+    dyn_a0 = np.zeros((Nd, N_JOINTS))
+    dyn_aq = np.zeros((Nd, N_JOINTS, N_JOINTS))
+    dyn_av = np.zeros((Nd, N_JOINTS, N_JOINTS))
+    dyn_Q = np.zeros((Nd, N_JOINTS, N_JOINTS))
     model, data = kin.model, kin.model.createData()
     if process == PROCESS_DYNAMICS:
         if meas.tau is None:
@@ -242,9 +250,10 @@ def prepare(meas: Measurements, kin: RobotKinematics, s: EKFSettings) -> Problem
             dyn_aq[k], dyn_av[k] = Dq, Dv
             Minv = np.triu(data.Minv) + np.triu(data.Minv, 1).T
             dyn_Q[k] = (Minv * sig_tau2) @ Minv.T
-    el_n0 = np.zeros((N, N_JOINTS))
-    el_m0 = np.zeros((N, N_JOINTS, N_JOINTS))
-    el_w2 = np.ones((N, N_JOINTS))
+    Ne = N if layout.elastic else 1
+    el_n0 = np.zeros((Ne, N_JOINTS))
+    el_m0 = np.zeros((Ne, N_JOINTS, N_JOINTS))
+    el_w2 = np.ones((Ne, N_JOINTS))
     el_c = np.asarray(s.compliance, float)
     if layout.elastic:
         if el_c.shape != (N_JOINTS,) or (el_c < 0).any() or not (el_c > 0).any():
@@ -291,13 +300,18 @@ def prepare(meas: Measurements, kin: RobotKinematics, s: EKFSettings) -> Problem
         bias_psd=float(s.bias_psd), max_rejections=int(s.max_inconsistent_updates), dropped=dropped)
 
 
+def robot_rows(pb: Problem, k_robot: int) -> tuple[int, int]:
+    """Rows of the dyn_* and the el_* arrays for robot sample k_robot (0 for a model not in use)."""
+    return (k_robot if pb.process == PROCESS_DYNAMICS else 0, k_robot if pb.layout.elastic else 0)
+
+
 def process_matrices(pb: Problem, dt: float, k_robot: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(Phi, b, Q) of one prediction step of length dt (s) at robot sample k_robot."""
     n = pb.n
     Phi, b, Q = np.empty((n, n)), np.empty(n), np.empty((n, n))
-    k = k_robot
-    build_process(dt, n, pb.process, pb.jerk_psd, pb.dyn_a0[k], pb.dyn_aq[k], pb.dyn_av[k],
-                  pb.dyn_Q[k], pb.layout.i_delta, pb.el_n0[k], pb.el_m0[k], pb.el_w2[k],
+    kd, k = robot_rows(pb, k_robot)
+    build_process(dt, n, pb.process, pb.jerk_psd, pb.dyn_a0[kd], pb.dyn_aq[kd], pb.dyn_av[kd],
+                  pb.dyn_Q[kd], pb.layout.i_delta, pb.el_n0[k], pb.el_m0[k], pb.el_w2[k],
                   pb.el_zeta, pb.el_c, pb.el_psd, pb.layout.i_bias, pb.bias_psd, Phi, b, Q)
     return Phi, b, Q
 
@@ -305,7 +319,7 @@ def process_matrices(pb: Problem, dt: float, k_robot: int) -> tuple[np.ndarray, 
 def link_matrices(pb: Problem, k_robot: int) -> tuple[np.ndarray, np.ndarray]:
     """(A, a): link-side kinematic state (q, qd, qdd) = A x + a at robot sample k_robot."""
     A, a = np.empty((18, pb.n)), np.empty(18)
-    k = k_robot
+    k = robot_rows(pb, k_robot)[1]
     link_map(pb.n, pb.layout.i_delta, pb.el_n0[k], pb.el_m0[k], pb.el_w2[k], pb.el_zeta, pb.el_c, A, a)
     return A, a
 
@@ -315,14 +329,15 @@ def link_matrices(pb: Problem, k_robot: int) -> tuple[np.ndarray, np.ndarray]:
 class Trace:
     """Per-event record a back-end returns (RTS needs priors and posteriors)."""
 
-    x_post: np.ndarray        # (E, n)
+    x_post: np.ndarray | None  # (E, n); None from the fast back-end without smoothing
     P_post: np.ndarray | None  # (E, n, n) when smoothing, else None
     x_prior: np.ndarray | None
     P_prior: np.ndarray | None
-    P_robot: np.ndarray       # (N, n, n) posterior covariance at each robot row
+    P_robot: np.ndarray | None  # (N, n, n) posterior covariance at each robot row (fast: when smoothing)
     x_robot: np.ndarray       # (N, n)
     nis: np.ndarray           # (E,) NaN where no update was attempted
     accepted: np.ndarray      # (E,) bool
+    P_link: np.ndarray | None = None   # (N, 6, 6) link-side angle covariance at the robot rows (fast)
 
 
 def divergence_at(pb: Problem, e: int, what: str) -> FilterDivergence:
