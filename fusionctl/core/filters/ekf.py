@@ -212,23 +212,24 @@ def _result(pb: Problem, s: EKFSettings, tr: Trace, x_rob: np.ndarray, P_rob: np
         P_link = P_rob[:, 0:6, 0:6].copy()
         if pb.layout.elastic:
             P_link += P_rob[:, 18:24, 18:24] + P_rob[:, 0:6, 18:24] + P_rob[:, 18:24, 0:6]
-    row = np.searchsorted(t, pb.ev_t, side="left")   # the robot row closing each event's interval
-    nis, gated, updates = {}, {}, {}
+    row = np.minimum(np.searchsorted(t, pb.ev_t, side="left"), N - 1)   # the robot row closing each interval
+    finite = np.isfinite(tr.nis)
+    nis, gated, updates, mean_nis = {}, {}, {}, {}
     for kind, name in enumerate(SENSOR_NAMES):
         mask = pb.ev_kind == kind
         col = np.full(N, np.nan)
-        attempted = mask & np.isfinite(tr.nis)
-        col[np.minimum(row[attempted], N - 1)] = tr.nis[attempted]
+        attempted = mask & finite
+        col[row[attempted]] = tr.nis[attempted]
         nis[name] = col
-        gated[name] = int((attempted & ~tr.accepted).sum())
+        n_attempted = int(attempted.sum())
         updates[name] = int((attempted & tr.accepted).sum())
-    enc = (pb.ev_kind == SENSOR_ENCODER) & np.isfinite(tr.nis)
+        gated[name] = n_attempted - updates[name]
+        mean_nis[name] = float(np.nanmean(tr.nis[mask])) if n_attempted else None
+    enc = (pb.ev_kind == SENSOR_ENCODER) & finite
     beyond = int((tr.nis[enc] > pb.gate[SENSOR_ENCODER]).sum()) if pb.gate[SENSOR_ENCODER] >= 0 else 0
     info = {"backend": backend, "events": int(pb.ev_t.size), "state_dim": pb.n,
             "updates": updates, "gated": gated, "encoder_nis_beyond_gate": beyond,
-            "dropped_outside_robot_span": pb.dropped,
-            "mean_nis": {k: (float(np.nanmean(tr.nis[pb.ev_kind == i])) if np.isfinite(tr.nis[pb.ev_kind == i]).any()
-                             else None) for i, k in enumerate(SENSOR_NAMES)},
+            "dropped_outside_robot_span": pb.dropped, "mean_nis": mean_nis,
             "smoother": s.smoother}
     return EKFResult(t_ns=t, x=x_rob, q_link=q_link, P_link=P_link, nis=nis, gated=gated,
                      updates=updates, info=info)

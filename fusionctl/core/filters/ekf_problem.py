@@ -196,7 +196,13 @@ def merge_events(meas: Measurements, settings: EKFSettings) -> tuple[np.ndarray,
     kind = np.concatenate(kinds)
     idx = np.concatenate(idxs)
     tie = np.array([_TIE_ORDER[k] for k in range(3)])[kind]
-    order = np.lexsort((idx, tie, t))
+    if -(2**61) < tr[0] and tr[-1] < 2**61:
+        # the order of lexsort((idx, tie, t)): a stable sort by t, then the tie rank (each
+        # sensor's samples come in index order; all lie in [tr[0], tr[-1]], so the key cannot
+        # overflow), and the stable sort merges the few sorted runs in linear time
+        order = np.argsort(t * 4 + tie, kind="stable")
+    else:
+        order = np.lexsort((idx, tie, t))
     t, kind, idx = t[order], kind[order], idx[order]
     robot = np.searchsorted(tr, t, side="right") - 1
     return t, kind, idx, robot.astype(np.int64), dropped
