@@ -13,9 +13,10 @@ compiles or loads its cache); then rounds (3, quick 2), each timing the fast bac
 machine; the best of each counts, and the per-round ratios show the spread. The elastic
 model (33 states) is timed the same way against its own floor. Figures: events/s, the
 ratios loop/floor and fast/reference, the real-time factor for 500 Hz robot data (data
-seconds per CPU second), the largest TCP difference between the back-ends, and a profile
-(microseconds per event of each sensor, loop and floors). All times are CPU times of the
-process (see ``_best``).
+seconds per CPU second), the largest TCP difference between the back-ends, a profile
+(microseconds per event of each sensor, loop and floors), and issue #17's goals (``goal_*``),
+each printed beside the same-run baseline it is judged against. All times are CPU times of
+the process (see ``_best``).
 """
 
 from __future__ import annotations
@@ -168,7 +169,43 @@ def run(quick: bool = False) -> dict:
             f"{model}fast_realtime_factor_500hz": round(duration / best[f"{model}fast"], 1)})
     out["max_tcp_difference_m"] = diff
     out["profile_us_per_event"] = profile
+    out.update(_goals(best, eps, rounds))
     return out
+
+
+GOAL_FAST_EVENTS_PER_S = 300_000     # issue #17: the fast back-end end to end
+GOAL_TIME_OVER_FLOOR = 1.5           # ... within 1.5x of the arithmetic floor of the same run
+GOAL_ELASTIC_EVENTS_PER_S = 80_000   # the elastic variant end to end
+
+
+def _goals(best: dict, eps: dict, rounds: list[dict]) -> dict:
+    """Issue #17's EKF goals, each beside the baseline of this run it is judged against.
+
+    The floor is the bare algebra (``ekf_fast.floor_pass``) timed in the same rounds; the
+    fast back-end keeps the expanded Joseph update, whose floor (``floor_joseph``) is the one
+    it can reach without changing its results (see docs/ekf.md).
+    """
+    def met(ok: bool) -> str:
+        return "met" if ok else "NOT met"
+
+    e2e = best["fast"] / best["floor"]
+    loop = best["loop"] / best["floor"]
+    joseph = best["floor_joseph"] / best["floor"]
+    per_round = [t["fast"] / t["floor"] for t in rounds]
+    return {
+        "fast_time_over_floor": round(e2e, 2),
+        "fast_time_over_floor_per_round_min_max": [round(min(per_round), 2), round(max(per_round), 2)],
+        "goal_fast_events_per_s": (f"{eps['fast']} end to end (goal >= {GOAL_FAST_EVENTS_PER_S}): "
+                                   f"{met(eps['fast'] >= GOAL_FAST_EVENTS_PER_S)}; same-run floor {eps['floor']}, "
+                                   f"Joseph floor {eps['floor_joseph']}"),
+        "goal_fast_within_floor": (f"end to end {e2e:.2f}x the floor of this run, the loop alone {loop:.2f}x "
+                                   f"(goal <= {GOAL_TIME_OVER_FLOOR}): {met(e2e <= GOAL_TIME_OVER_FLOOR)}; "
+                                   f"the Joseph update the back-end keeps is {joseph:.2f}x the floor by itself, "
+                                   f"the loop {best['loop'] / best['floor_joseph']:.2f}x that"),
+        "goal_elastic_events_per_s": (f"{eps['elastic_fast']} end to end (goal >= {GOAL_ELASTIC_EVENTS_PER_S}): "
+                                      f"{met(eps['elastic_fast'] >= GOAL_ELASTIC_EVENTS_PER_S)}; same-run floor "
+                                      f"{eps['elastic_floor']}"),
+    }
 
 
 def _profile(meas: Measurements, kin: RobotKinematics, settings: EKFSettings) -> dict:

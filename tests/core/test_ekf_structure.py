@@ -219,3 +219,42 @@ def test_fast_filter_gives_the_same_bytes_for_the_same_input(kin):
     for name in ("x", "q_link", "P_link"):
         assert getattr(a, name).tobytes() == getattr(b, name).tobytes()
     assert all(np.array_equal(a.nis[k], b.nis[k], equal_nan=True) for k in a.nis)
+
+
+@pytest.mark.parametrize("elastic", [False, True])
+def test_the_loops_link_covariance_has_the_bits_of_the_full_one(kin, elastic):
+    """Without RTS the loop keeps P_link itself; it equals the sum numpy forms from the full P."""
+    c = (4e-5,) * 3 + (2e-4,) * 3
+    if elastic:
+        meas, _ = synthetic_run(kin, duration_s=0.5, seed=4, compliance=c, zeta=0.07, imu_bias=(0.02, -0.01, 0.015))
+        s = EKFSettings(elastic=True, imu_bias=True, compliance=c)
+    else:
+        meas, _ = synthetic_run(kin, duration_s=0.5, seed=5, imu_bias=(0.02, -0.01, 0.015))
+        s = EKFSettings(imu_bias=True)
+    pb = prepare(meas, kin, s)
+    lean, full = ekf_fast.run_fast(pb, kin, s, keep_all=False), ekf_fast.run_fast(pb, kin, s, keep_all=True)
+    P = full.P_robot
+    want = P[:, 0:6, 0:6].copy()
+    if elastic:
+        want += P[:, 18:24, 18:24] + P[:, 0:6, 18:24] + P[:, 18:24, 0:6]
+    assert lean.P_link.tobytes() == want.tobytes() == full.P_link.tobytes()
+    assert lean.x_robot.tobytes() == full.x_robot.tobytes()
+    assert lean.P_robot is None and lean.x_post is None
+
+
+def test_events_merge_in_time_then_imu_optical_encoder_then_index():
+    """The one stable sort gives lexsort's order, ties at equal times included."""
+    from fusionctl.core.filters.ekf_problem import Measurements, merge_events
+
+    t_rob = np.arange(0, 100, 10, dtype=np.int64) * 1_000_000
+    t_opt = np.sort(RNG.choice(t_rob, 12)).astype(np.int64)          # repeats and ties with the robot
+    t_imu = np.sort(np.r_[t_rob[::3], t_rob[2], t_opt[:3]]).astype(np.int64)
+    meas = Measurements(t_robot_ns=t_rob, q_encoder=np.zeros((t_rob.size, 6)), t_optical_ns=t_opt,
+                        v_optical=np.zeros((t_opt.size, 2)), t_imu_ns=t_imu, f_imu=np.zeros((t_imu.size, 3)))
+    t, kind, idx, robot, dropped = merge_events(meas, EKFSettings())
+    ts = np.r_[t_rob, t_opt, t_imu]
+    ks = np.r_[np.zeros(t_rob.size), np.ones(t_opt.size), np.full(t_imu.size, 2)].astype(np.int64)
+    ix = np.r_[np.arange(t_rob.size), np.arange(t_opt.size), np.arange(t_imu.size)]
+    order = np.lexsort((ix, np.array([2, 1, 0])[ks], ts))
+    assert np.array_equal(t, ts[order]) and np.array_equal(kind, ks[order]) and np.array_equal(idx, ix[order])
+    assert dropped == 0 and np.array_equal(robot, np.searchsorted(t_rob, t, side="right") - 1)
