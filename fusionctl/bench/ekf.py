@@ -9,7 +9,7 @@ fixed H, as the minimal ``P - U^T U`` and with the Joseph form the back-end keep
 Jacobians, gating, checks or stored trace. The compiled code is warmed up first (numba
 compiles or loads its cache); then rounds (3, quick 2), each timing the fast back-end
 (``run_ekf``, and its compiled loop alone on the prepared problem), the floors (best of
-3 each) and the reference once, alternating so that all see the same load of a shared
+``REPEATS`` each) and the reference once, alternating so that all see the same load of a shared
 machine; the best of each counts, and the per-round ratios show the spread. The elastic
 model (33 states) is timed the same way against its own floor. Figures: events/s, the
 ratios loop/floor and fast/reference, the real-time factor for 500 Hz robot data (data
@@ -79,6 +79,9 @@ def _crop(meas: Measurements, seconds: float) -> Measurements:
                                v_optical=meas.v_optical[o], t_imu_ns=meas.t_imu_ns[i], f_imu=meas.f_imu[i])
 
 
+REPEATS = 7   # calls per timing and round (each 5-50 ms): the least of them is the least disturbed
+
+
 def _best(fn, repeats: int) -> tuple[float, object]:
     """Least CPU time (s, of the whole process: BLAS threads count) of ``repeats`` calls, and the output.
 
@@ -136,7 +139,7 @@ def run(quick: bool = False) -> dict:
     best = dict.fromkeys([*timed, "reference"], np.inf)
     rounds = []
     for _ in range(2 if quick else 3):
-        t = {name: _best(fn, 3)[0] for name, fn in timed.items()}
+        t = {name: _best(fn, REPEATS)[0] for name, fn in timed.items()}
         t["reference"], res_ref = _best(lambda: run_ekf(meas, kin, settings, "reference"), 1)
         best = {name: min(best[name], t[name]) for name in best}
         rounds.append(t)

@@ -258,3 +258,11 @@ def test_events_merge_in_time_then_imu_optical_encoder_then_index():
     order = np.lexsort((ix, np.array([2, 1, 0])[ks], ts))
     assert np.array_equal(t, ts[order]) and np.array_equal(kind, ks[order]) and np.array_equal(idx, ix[order])
     assert dropped == 0 and np.array_equal(robot, np.searchsorted(t_rob, t, side="right") - 1)
+
+
+def test_the_chain_is_kept_per_model_object(kin):
+    a = ekf_fast.chain_of(kin)
+    assert ekf_fast.chain_of(kin) is a
+    other = RobotKinematics(load_robot("ur5e"), tool=load_tool())
+    b = ekf_fast.chain_of(other)
+    assert b is not a and np.array_equal(b.Rj, a.Rj) and sorted(b.frames) == sorted(a.frames)

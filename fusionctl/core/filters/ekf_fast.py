@@ -11,6 +11,8 @@ definiteness is checked with an in-place Cholesky. The compiled code is
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 from fusionctl.core.filters.ekf_compiled import (
@@ -38,9 +40,23 @@ _WHAT = {BAD_S: "innovation covariance not positive definite", NOT_FINITE: "stat
          BAD_P: "covariance not positive definite"}
 
 
+_CHAINS: "weakref.WeakKeyDictionary[RobotKinematics, tuple[object, Chain]]" = weakref.WeakKeyDictionary()
+
+
+def chain_of(kin: RobotKinematics) -> Chain:
+    """``Chain.from_kinematics(kin)``, kept while ``kin`` lives and holds the same model object
+    (RobotKinematics builds its Pinocchio model once, in ``__init__``)."""
+    hit = _CHAINS.get(kin)
+    if hit is not None and hit[0] is kin.model:
+        return hit[1]
+    chain = Chain.from_kinematics(kin)
+    _CHAINS[kin] = (kin.model, chain)
+    return chain
+
+
 def run_fast(pb: Problem, kin: RobotKinematics, s: EKFSettings, keep_all: bool) -> Trace:
     """Run the compiled filter on a prepared problem; FilterDivergence on failure."""
-    chain = Chain.from_kinematics(kin)
+    chain = chain_of(kin)
     for f in (*s.optical_frames, s.imu_frame):
         if f not in chain.frames:
             raise ValueError(f"frame '{f}' is not on the last link of the robot model")
