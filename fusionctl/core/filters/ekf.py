@@ -192,37 +192,44 @@ def run_ekf(meas: Measurements, kin: RobotKinematics, settings: EKFSettings | No
         x_rob, P_rob = rts_reference(pb, tr) if smooth else (tr.x_robot, tr.P_robot)
     else:
         tr = ekf_fast.run_fast(pb, kin, s, keep_all=smooth)
-        x_rob, P_rob = ekf_fast.rts_fast(pb, tr) if smooth else (tr.x_robot, tr.P_robot)
+        # without RTS the compiled loop keeps the link-side covariance itself (no (N, n, n) copy)
+        x_rob, P_rob = ekf_fast.rts_fast(pb, tr) if smooth else (tr.x_robot, None)
     return _result(pb, s, tr, x_rob, P_rob, backend)
 
 
-def _result(pb: Problem, s: EKFSettings, tr: Trace, x_rob: np.ndarray, P_rob: np.ndarray,
+def _result(pb: Problem, s: EKFSettings, tr: Trace, x_rob: np.ndarray, P_rob: np.ndarray | None,
             backend: str) -> EKFResult:
+    """The EKFResult of a run; ``P_rob`` None: the link-side covariance is the trace's ``P_link``."""
     N = pb.z_enc.shape[0]
     t = np.asarray(pb.ev_t[pb.ev_kind == SENSOR_ENCODER])
-    # link side q_l = q + delta and its covariance
+    # link side q_l = q + delta and its covariance (the fast loop sums P_link in the same order)
     q_link = x_rob[:, 0:6].copy()
-    P_link = P_rob[:, 0:6, 0:6].copy()
     if pb.layout.elastic:
         q_link += x_rob[:, 18:24]
-        P_link += P_rob[:, 18:24, 18:24] + P_rob[:, 0:6, 18:24] + P_rob[:, 18:24, 0:6]
-    row = np.searchsorted(t, pb.ev_t, side="left")   # the robot row closing each event's interval
-    nis, gated, updates = {}, {}, {}
+    if P_rob is None:
+        P_link = tr.P_link
+    else:
+        P_link = P_rob[:, 0:6, 0:6].copy()
+        if pb.layout.elastic:
+            P_link += P_rob[:, 18:24, 18:24] + P_rob[:, 0:6, 18:24] + P_rob[:, 18:24, 0:6]
+    row = np.minimum(np.searchsorted(t, pb.ev_t, side="left"), N - 1)   # the robot row closing each interval
+    finite = np.isfinite(tr.nis)
+    nis, gated, updates, mean_nis = {}, {}, {}, {}
     for kind, name in enumerate(SENSOR_NAMES):
         mask = pb.ev_kind == kind
         col = np.full(N, np.nan)
-        attempted = mask & np.isfinite(tr.nis)
-        col[np.minimum(row[attempted], N - 1)] = tr.nis[attempted]
+        attempted = mask & finite
+        col[row[attempted]] = tr.nis[attempted]
         nis[name] = col
-        gated[name] = int((attempted & ~tr.accepted).sum())
+        n_attempted = int(attempted.sum())
         updates[name] = int((attempted & tr.accepted).sum())
-    enc = (pb.ev_kind == SENSOR_ENCODER) & np.isfinite(tr.nis)
+        gated[name] = n_attempted - updates[name]
+        mean_nis[name] = float(np.nanmean(tr.nis[mask])) if n_attempted else None
+    enc = (pb.ev_kind == SENSOR_ENCODER) & finite
     beyond = int((tr.nis[enc] > pb.gate[SENSOR_ENCODER]).sum()) if pb.gate[SENSOR_ENCODER] >= 0 else 0
     info = {"backend": backend, "events": int(pb.ev_t.size), "state_dim": pb.n,
             "updates": updates, "gated": gated, "encoder_nis_beyond_gate": beyond,
-            "dropped_outside_robot_span": pb.dropped,
-            "mean_nis": {k: (float(np.nanmean(tr.nis[pb.ev_kind == i])) if np.isfinite(tr.nis[pb.ev_kind == i]).any()
-                             else None) for i, k in enumerate(SENSOR_NAMES)},
+            "dropped_outside_robot_span": pb.dropped, "mean_nis": mean_nis,
             "smoother": s.smoother}
     return EKFResult(t_ns=t, x=x_rob, q_link=q_link, P_link=P_link, nis=nis, gated=gated,
                      updates=updates, info=info)
