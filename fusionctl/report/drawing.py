@@ -18,6 +18,7 @@ from matplotlib.figure import Figure as MplFigure
 from matplotlib.patches import Patch
 from PIL import Image
 
+from fusionctl.report import figure_pool
 from fusionctl.report.model import colour
 
 DPI = 110
@@ -61,19 +62,35 @@ def safe_label(text: str, max_len: int = 28) -> str:
 
 def new_figure(w: float, h: float, nrows: int = 1, ncols: int = 1, *,
          margins: tuple[float, float, float, float] = (0.8, 0.25, 0.35, 0.55),
-         wspace: float = 0.25, hspace: float = 0.3, **kw):
+         wspace: float = 0.25, hspace: float = 0.3, reuse: bool = False, **kw):
     """A figure of w x h inches with fixed margins (left, right, top, bottom in inches).
 
     Fixed margins instead of matplotlib's constrained layout: the layout pass costs about
     a third of the drawing time, and the report draws ten figures per run.
+    ``reuse``: take an idle figure of the same layout from this process's pool, reset
+    (``fusionctl.report.figure_pool``; ``encode_png`` hands it back), else build one.
     """
+    key = None
+    if reuse and figure_pool.enabled():
+        key = (w, h, nrows, ncols, tuple(margins), wspace, hspace,
+               tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in kw.items())))
+        got = figure_pool.acquire(key)
+        if got is not None:
+            return got
     fig = MplFigure(figsize=(w, h), dpi=DPI)
     FigureCanvasAgg(fig)
     left, right, top, bottom = margins
     fig.subplots_adjust(left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h,
                         wspace=wspace, hspace=hspace)
     axes = fig.subplots(nrows, ncols, squeeze=False, **kw)
+    if key is not None:
+        figure_pool.register(fig, axes, key)
     return fig, axes
+
+
+def pooled_figure(w: float, h: float, nrows: int = 1, ncols: int = 1, **kw):
+    """``new_figure(..., reuse=True)``: the run report's figures (see figure_pool's rules)."""
+    return new_figure(w, h, nrows, ncols, reuse=True, **kw)
 
 
 def encode_png(fig: MplFigure) -> bytes:
@@ -96,6 +113,7 @@ def encode_png(fig: MplFigure) -> bytes:
     indexed.putpalette(palette)
     buf = io.BytesIO()
     indexed.save(buf, format="png", compress_level=6)
+    figure_pool.release(fig)
     return buf.getvalue()
 
 

@@ -14,7 +14,7 @@ from matplotlib.figure import Figure as MplFigure
 
 from fusionctl.report import analysis
 from fusionctl.report.drawing import (
-    METRIC_TITLE, Figure, bar_panel, break_at_gaps, column_points, encode_png, new_figure,
+    METRIC_TITLE, Figure, bar_panel, break_at_gaps, column_points, encode_png, pooled_figure,
     report_style, safe_label,
 )
 from fusionctl.report.model import RunData, Trace, colour, estimator_family, estimator_order
@@ -111,7 +111,7 @@ def xy_overlay(data: RunData) -> Figure:
     if not traces:
         meta.reason = "No path to draw: the run has no estimates, no tracker and no truth."
         return meta
-    fig, ax = new_figure(7.6, 5.6, margins=(0.8, 1.9, 0.2, 0.55))
+    fig, ax = pooled_figure(7.6, 5.6, margins=(0.8, 1.9, 0.2, 0.55))
     ax = ax[0, 0]
     for tr in traces:
         x, y = _xy_mm(tr)
@@ -189,7 +189,7 @@ def corner_zoom(data: RunData) -> Figure:
     wide = float(np.clip(1.4 * max(dists + [0.0]), 0.3e-3, 6e-3))
     tight = float(np.clip(3.0 * sorted(dists)[len(dists) // 2] if dists else 0.2e-3, 0.12e-3, 1e-3))
     panels = [wide] if wide < 2.5 * tight else [wide, tight]
-    fig, axes = new_figure(4.3 * len(panels) + 2.0, 4.6, 1, len(panels), margins=(0.8, 1.95, 0.35, 0.55),
+    fig, axes = pooled_figure(4.3 * len(panels) + 2.0, 4.6, 1, len(panels), margins=(0.8, 1.95, 0.35, 0.55),
                      wspace=0.35)
     handles: dict[str, object] = {}
     for ax, h in zip(axes[0], panels):
@@ -252,7 +252,7 @@ def fk_rpd_tracker(data: RunData) -> Figure:
         meta.reason = ("Needs the tracker and at least one rpd or fk estimate (any label) "
                        f"(this run has: {', '.join(sorted(have | set(data.estimators))) or 'none of them'}).")
         return meta
-    fig, ax = new_figure(7.6, 5.6, margins=(0.8, 1.9, 0.2, 0.55))
+    fig, ax = pooled_figure(7.6, 5.6, margins=(0.8, 1.9, 0.2, 0.55))
     ax = ax[0, 0]
     for tr in traces:
         x, y = _xy_mm(tr)
@@ -292,7 +292,7 @@ def iso_detail(data: RunData, first: int = 28, last: int = 31) -> Figure:
         return meta
     segs = set(range(first - 1, last - 1))  # 1-based waypoint k is index k-1; segment k-1 -> k
     traces = _path_traces(data, kinds=("truth", "tracker", "estimate"))
-    fig, axes = new_figure(10.5, 4.4, 1, 2, margins=(0.8, 1.6, 0.3, 0.55), wspace=0.3, width_ratios=[1, 1.6])
+    fig, axes = pooled_figure(10.5, 4.4, 1, 2, margins=(0.8, 1.6, 0.3, 0.55), wspace=0.3, width_ratios=[1, 1.6])
     axl, axr = axes[0]
     wl = w[first - 1:last, :2] * 1e3
     axl.plot(wl[:, 0], wl[:, 1], color=colour("command"), lw=0.9, ls=(0, (1, 1.5)), label="commanded")
@@ -390,7 +390,7 @@ def errors_over_time(data: RunData, ref: str) -> Figure:
         meta.reason = (f"No {ref} to compare with." if ref not in data.traces else
                        f"No estimate overlaps the {ref} in time.")
         return meta
-    fig, axes = new_figure(10.5, 6.6, 3, 2, margins=(0.8, 0.2, 0.35, 0.9), wspace=0.22, hspace=0.15, sharex=True)
+    fig, axes = pooled_figure(10.5, 6.6, 3, 2, margins=(0.8, 0.2, 0.35, 0.9), wspace=0.22, hspace=0.15, sharex=True)
     columns = column_points(fig, axes[0, 0])
     for name, es in series.items():
         label = data.traces[name].label
@@ -437,7 +437,7 @@ def metric_bars(data: RunData, ref: str) -> Figure:
         return meta
     labels = [data.traces[n].label if n in data.traces else str(est[n].get("label", n)) for n in names]
     axes_names = [a for a in ("x", "y", "z") if any(a in est[n][key] for n in names)]
-    fig, axes = new_figure(10.5, 3.7, 1, 3, margins=(0.75, 0.2, 0.3, 0.8), wspace=0.32)
+    fig, axes = pooled_figure(10.5, 3.7, 1, 3, margins=(0.75, 0.2, 0.3, 0.8), wspace=0.32)
     for ax, metric in zip(axes[0], ("rmse_m", "maxae_m", "std_m")):
         vals = [{a: (est[n][key].get(a, {}).get(metric) * 1e6 if est[n][key].get(a, {}).get(metric)
                      is not None else None) for a in axes_names} for n in names]
@@ -458,7 +458,7 @@ def nis_figure(data: RunData) -> Figure:
     if not rows:
         meta.reason = "No estimator wrote NIS diagnostics (nis_* columns)."
         return meta
-    fig, axes = new_figure(10.5, 1.9 * len(rows) + 0.6, len(rows), 1, margins=(0.8, 1.95, 0.3, 0.5),
+    fig, axes = pooled_figure(10.5, 1.9 * len(rows) + 0.6, len(rows), 1, margins=(0.8, 1.95, 0.3, 0.5),
                      hspace=0.45, sharex=True)
     for ax, (name, sensor, t, v) in zip(axes[:, 0], rows):
         dof = data.estimators[name].meta.get("nis_dof_used", {}).get(sensor, 0)
@@ -493,7 +493,7 @@ def streams_figure(data: RunData) -> Figure:
     if not data.streams:
         meta.reason = "No streams/ or aligned/ tables in the run."
         return meta
-    fig, axes = new_figure(10.5, 1.9 * len(data.streams) + 0.5, len(data.streams), 1,
+    fig, axes = pooled_figure(10.5, 1.9 * len(data.streams) + 0.5, len(data.streams), 1,
                      margins=(0.8, 0.2, 0.3, 0.5), hspace=0.5,
                      sharex=all(p.clock == "reference" for p in data.streams))
     cmap = matplotlib.colormaps["tab10"]
