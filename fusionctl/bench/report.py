@@ -8,15 +8,25 @@ much of the time is drawing rather than reading. Times are wall-clock seconds on
 machine, best of the repeats; ``*_cpu_s`` process CPU seconds (the goal: at most 1 CPU-s
 per run report), split into reading, figures, recording and HTML.
 
-Floor: ``figure_floor_cpu_s`` draws the same figures (the same sizes and axes grids, as
-``run_figures.new_figure`` was called for the run) with no data in them and encodes them the same
-way: what matplotlib's axes, ticks, labels and the PNG cost before a single line is drawn.
+Batch: ``batch_*`` renders several runs of the same size in this process, as a campaign's
+report worker does: the first with an empty figure pool, then the median warm per-run CPU
+(the goal's figure), with figure reuse (``fusionctl.report.figure_pool``) and, as the
+same-run baseline, with every figure built fresh (``FUSIONCTL_REPORT_REUSE=0``).
+
+Floors: ``figure_floor_cpu_s`` draws the same figures (the same sizes and axes grids, as
+``run_figures.pooled_figure`` was called for the run) with no data in them on fresh figures
+and encodes them the same way: what matplotlib's axes, ticks, labels and the PNG cost before
+a single line is drawn. ``figure_floor_reused_cpu_s`` is the same on reused figures: what a
+warm run still pays before its data (drawing the ticks' labels and lines, the PNG encoding).
 Sizes: ``run_page_kb`` is index.html (every figure embedded; goal 600 KB), beside the
 figures' PNG bytes and the recording.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -34,8 +44,41 @@ def _best(fn, repeats: int) -> tuple[float, float]:
     return wall, cpu
 
 
+@contextlib.contextmanager
+def _reuse(on: bool):
+    """Figure reuse on or off (fusionctl.report.figure_pool), starting from an empty pool."""
+    from fusionctl.report import figure_pool
+
+    old = os.environ.get("FUSIONCTL_REPORT_REUSE")
+    os.environ["FUSIONCTL_REPORT_REUSE"] = "1" if on else "0"
+    figure_pool.clear()
+    try:
+        yield
+    finally:
+        figure_pool.clear()
+        if old is None:
+            del os.environ["FUSIONCTL_REPORT_REUSE"]
+        else:
+            os.environ["FUSIONCTL_REPORT_REUSE"] = old
+
+
+def _batch_cpu(run_dirs: list[Path], reuse: bool) -> tuple[float, float]:
+    """Process CPU seconds of report_run over ``run_dirs`` in this process, the figure pool
+    empty at the start: (the first run, the median of the others)."""
+    from fusionctl.stages.report import report_run
+
+    cpu = []
+    with _reuse(reuse):
+        for run_dir in run_dirs:
+            c0 = time.process_time()
+            report_run(run_dir)
+            cpu.append(time.process_time() - c0)
+    return cpu[0], statistics.median(cpu[1:]) if len(cpu) > 1 else cpu[0]
+
+
 def _parts_cpu(run_dir: Path, repeats: int) -> dict:
-    """CPU seconds of a run report's parts (best of ``repeats``) and the figures' floor."""
+    """CPU seconds of a warm run report's parts (best of ``repeats``, figures reused) and the
+    figures' floors: the same layouts drawn empty on fresh figures and on reused ones."""
     from fusionctl.report import drawing, recording, render, run_figures
     from fusionctl.report.model import palette_for
     from fusionctl.report.run_loader import load_run
@@ -43,33 +86,45 @@ def _parts_cpu(run_dir: Path, repeats: int) -> dict:
     _, read = _best(lambda: load_run(run_dir), repeats)
     data = load_run(run_dir)
     layouts, n_axes = [], []
-    new = run_figures.new_figure
+    pooled = run_figures.pooled_figure
 
-    def recording_new(*a, **kw):
+    def recording_pooled(*a, **kw):
         layouts.append((a, kw))
-        fig, axes = new(*a, **kw)
+        fig, axes = pooled(*a, **kw)
         n_axes.append(axes.size)
         return fig, axes
 
     with palette_for(data.estimators):
-        run_figures.new_figure = recording_new
+        run_figures.pooled_figure = recording_pooled
         try:
             figs = run_figures.run_figures(data)
         finally:
-            run_figures.new_figure = new
-        _, draw = _best(lambda: run_figures.run_figures(data), repeats)
-        _, rrd = _best(lambda: recording.run_recording(data), repeats)
-        _, html = _best(lambda: render.render_run(data, figs, recording_name="recording.rrd"), repeats)
+            run_figures.pooled_figure = pooled
+        with _reuse(False):
+            _, draw_fresh = _best(lambda: run_figures.run_figures(data), repeats)
+        with _reuse(True):
+            run_figures.run_figures(data)     # the pool filled: what every later run finds
+            _, draw = _best(lambda: run_figures.run_figures(data), repeats)
+            _, rrd = _best(lambda: recording.run_recording(data), repeats)
+            _, html = _best(lambda: render.render_run(data, figs, recording_name="recording.rrd"), repeats)
 
-    @drawing.report_style
-    def empty_figures():
-        for a, kw in layouts:
-            drawing.encode_png(new(*a, **kw)[0])
+    def empty_figures(make):
+        @drawing.report_style
+        def draw():
+            for a, kw in layouts:
+                drawing.encode_png(make(*a, **kw)[0])
+        return draw
 
-    _, floor = _best(empty_figures, repeats)
+    with _reuse(False):
+        _, floor = _best(empty_figures(drawing.new_figure), repeats)
+    with _reuse(True):
+        empty_figures(pooled)()
+        _, floor_reused = _best(empty_figures(pooled), repeats)
     return {"run_read_cpu_s": round(read, 3), "run_figures_cpu_s": round(draw, 3),
+            "run_figures_fresh_cpu_s (baseline: no reuse)": round(draw_fresh, 3),
             "run_recording_cpu_s": round(rrd, 3), "run_html_cpu_s": round(html, 3),
-            "figure_floor_cpu_s (same axes, no data)": round(floor, 3),
+            "figure_floor_cpu_s (same axes, no data, fresh figures)": round(floor, 3),
+            "figure_floor_reused_cpu_s (same axes, no data, reused figures)": round(floor_reused, 3),
             "figures_drawn": sum(f.png is not None for f in figs), "axes_drawn": sum(n_axes)}
 
 
@@ -91,6 +146,13 @@ def run(quick: bool = False) -> dict:
         report_run(one)                       # includes the imports a fresh `fusionctl report` pays
         first = time.perf_counter() - t0
         warm, warm_cpu = _best(lambda: report_run(one), repeats)
+        # a batch of runs of the same size, as a campaign's report worker renders them:
+        # the first with an empty figure pool, then the warm per-run cost; figures reused,
+        # and fresh for every figure (the baseline), in this same run
+        batch = [one] + [write_synthetic_run(tmp / f"batch{k}", path=p, feed_mm_s=50.0, laps=laps, seed=20 + k)
+                         for k, p in enumerate(("circle", "triangle", "iso", "triangle")[: 1 if quick else 4])]
+        fresh_first, fresh_warm = _batch_cpu(batch, reuse=False)
+        reuse_first, reuse_warm = _batch_cpu(batch, reuse=True)
         load, _ = _best(lambda: load_run(one), repeats)
         robot_t = load_run(one).streams[0].t
         run_s = float(robot_t[-1] - robot_t[0])
@@ -122,6 +184,13 @@ def run(quick: bool = False) -> dict:
         "run_report_vs_read": round(warm / load, 1) if load > 0 else None,
         "run_report_vs_target_5s": round(warm / 5.0, 3),
         "run_report_cpu_vs_target_1cpu_s": round(warm_cpu / 1.0, 2),
+        "batch_runs": len(batch),
+        "batch_first_run_cpu_s (empty figure pool)": round(reuse_first, 3),
+        "batch_warm_per_run_cpu_s (goal 1 CPU-s)": round(reuse_warm, 3),
+        "batch_first_run_cpu_s_no_reuse (baseline)": round(fresh_first, 3),
+        "batch_warm_per_run_cpu_s_no_reuse (baseline)": round(fresh_warm, 3),
+        "batch_warm_reuse_vs_no_reuse": round(reuse_warm / fresh_warm, 2) if fresh_warm > 0 else None,
+        "batch_warm_vs_target_1cpu_s": round(reuse_warm / 1.0, 2),
         **parts,
         "run_page_kb": round(page_bytes / 1e3, 1),
         "run_page_vs_target_600kb": round(page_bytes / 600e3, 2),
