@@ -28,7 +28,8 @@ from scipy.interpolate import CubicSpline
 
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
 from fusionctl.sim.controller import CONTROL_RATE_HZ
-from fusionctl.sim.heldout import GearModel, dahl_step, structural_displacement
+from fusionctl.sim import stepping
+from fusionctl.sim.heldout import GearModel, structural_displacement
 from fusionctl.sim.spec import HeldOutConfig, JointConfig, ServoConfig
 
 DENSE_RATE_HZ = 2000.0   # rate of the sensor-side kinematics (the MTi's internal sampling)
@@ -129,17 +130,17 @@ def simulate_joints(true_kin: RobotKinematics, t_ctrl: np.ndarray, q_cmd: np.nda
     ql = np.empty_like(qm)
     vl = np.empty_like(qm)
     al = np.empty_like(qm)
-    q = static_equilibrium(true_kin, qm[0], K)
+    q = np.ascontiguousarray(static_equilibrium(true_kin, qm[0], K), dtype=float)
     v = np.zeros(6)
+    tau = np.empty(6)
     aba = pin.aba
-    drive = K * qm + D * vm          # the motor-side part of the spring-damper torque, vectorised
-    for k in range(n):               # symplectic Euler: v from a(q_k, v_k), then q from the new v
-        a = aba(model, data, q, v, drive[k] - K * q - D * v)
-        ql[k] = q
-        vl[k] = v
-        al[k] = a
-        v = v + h * a
-        q = q + h * v
+    drive = np.ascontiguousarray(K * qm + D * vm)   # the motor-side part of the spring-damper torque
+    # symplectic Euler: v from a(q_k, v_k), then q from the new v; the arithmetic around ABA is
+    # one compiled call per step (fusionctl.sim.stepping), q, v and tau updated in place
+    stepping.linear_torque(0, drive, K, D, q, v, tau)
+    step = stepping.linear_step
+    for k in range(n):
+        step(k, aba(model, data, q, v, tau), h, drive, K, D, q, v, tau, ql, vl, al)
     tau_joint = K * (qm - ql) + D * (vm - vl)
     # v_k of symplectic Euler belongs half a step before q_k; the central difference
     # (q_{k+1} - q_{k-1}) / 2h = v_k + h a_k / 2 is the velocity at q_k (the optical sensors
@@ -157,7 +158,6 @@ def _simulate_gear(true_kin: RobotKinematics, t: np.ndarray, qm: np.ndarray, vm:
     qo, vo = qm + te, vm + ted              # the gear's output side before the elasticity
     model, data = true_kin.model, true_kin.data
     n = len(t)
-    ql, vl, al, tau = (np.empty_like(qm) for _ in range(4))
     q = qo[0].copy()
     for _ in range(50):                     # static equilibrium: spring(q_o - q_l) = G(q_l), z = 0
         q_new = qo[0] - gear.deflection(true_kin.gravity_torque(q))
@@ -166,17 +166,21 @@ def _simulate_gear(true_kin: RobotKinematics, t: np.ndarray, qm: np.ndarray, vm:
         q = q_new
     v = np.zeros(6)
     z = np.zeros(6)
+    q = np.ascontiguousarray(q, dtype=float)
     d_prev = qo[0] - q
-    aba = pin.aba
+    # per step: d = q_o - q_l, z = dahl_step(z, d - d_prev), torque = spring(d) + T_h z + D (v_o - v),
+    # a = ABA, then symplectic Euler; all but ABA in one compiled call (fusionctl.sim.stepping)
+    P = np.ascontiguousarray(np.vstack([gear.K1, gear.K2, gear.K3, gear.T1, gear.T2, gear.d1, gear.d2,
+                                        gear.hysteresis_torque, D]), dtype=float)
+    qo, vo = np.ascontiguousarray(qo), np.ascontiguousarray(vo)
+    out = np.empty((4, n, 6))
+    ql, vl, al, tau = out
+    torque = np.empty(6)
+    sigma = float(gear.hysteresis_sigma)
+    stepping.gear_torque(0, qo, vo, q, v, z, d_prev, P, sigma, torque)
+    aba, step = pin.aba, stepping.gear_step
     for k in range(n):
-        d = qo[k] - q
-        z = dahl_step(z, d - d_prev, gear.hysteresis_sigma)
-        d_prev = d
-        torque = gear.spring_torque(d) + gear.hysteresis_torque * z + D * (vo[k] - v)
-        a = aba(model, data, q, v, torque)
-        ql[k], vl[k], al[k], tau[k] = q, v, a, torque
-        v = v + h * a
-        q = q + h * v
+        step(k, aba(model, data, q, v, torque), h, qo, vo, q, v, z, d_prev, P, sigma, torque, out)
     return JointStates(t=t, q_motor=qm, qd_motor=vm, q_link=ql, qd_link=vl + 0.5 * h * al, qdd_link=al,
                        tau_joint=tau, substeps=n_sub, stiffness=K, damping=D)
 
