@@ -199,6 +199,20 @@ class DenseKinematics:
     tool_rot: np.ndarray | None = None   # (N, 3, 3) tool orientation in base (held-out: SMR centring)
 
 
+def _batched_matvec(R: np.ndarray, x: np.ndarray, *, fortran: bool) -> np.ndarray:
+    """``R[k] @ x[k]`` for stacks of 3x3 matrices, each item laid out in memory as the per-sample
+    product had it (``fortran``: column-major, as Pinocchio hands out rotations; else row-major,
+    e.g. their transposes), so numpy takes the same BLAS kernel and the bits are the per-sample
+    loop's."""
+    if fortran:
+        R = np.swapaxes(np.ascontiguousarray(np.swapaxes(R, -1, -2)), -1, -2)
+    else:
+        R = np.ascontiguousarray(R)
+    if x.ndim == 1:
+        return np.matmul(R, x)
+    return np.matmul(R, x[..., None])[..., 0]
+
+
 def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
                      held_out: HeldOutConfig | None = None) -> DenseKinematics:
     """Frame positions, velocities and the IMU's specific force every 0.5 ms (Pinocchio, analytic).
@@ -206,67 +220,80 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     With ``held_out`` bearing tilt or link bending on, the TCP, SMR and optical sensors are
     displaced by the structure's small rotations under the moments the joints transmit
     (RNEA of the true model at each instant); the IMU's orientation change (1e-5 rad, a
-    1e-4 m/s^2 change of its gravity projection, below its noise) is not applied."""
+    1e-4 m/s^2 change of its gravity projection, below its noise) is not applied.
+
+    Cost: Pinocchio is called per sample (it has no batch API for these), so the loop reads
+    each frame once (a placement as one 4x4) and leaves the small products (R^T g, the joint
+    moments R f) to batched numpy afterwards, item layouts kept (``_batched_matvec``).
+
+    Known defect, kept for byte-identical outputs (docs/simulator.md "Performance"):
+    ``pinocchio.rnea`` does not update ``data.oMi``, so the structural model has always used
+    the joint placements, pivots, axes, optical-sensor positions and tool rotation of the
+    *last* dense sample (where the placement pass left them) with the joint forces of each
+    sample. Reproduced here exactly; correcting it changes held-out outputs."""
     step = int(states.substeps // (DENSE_RATE_HZ / CONTROL_RATE_HZ))
     q, v, a = states.q_link[::step], states.qd_link[::step], states.qdd_link[::step]
     model, data = true_kin.model, true_kin.data
     f_tool, f_smr, f_imu = (true_kin.frame_id(f) for f in ("tool", "smr", "imu"))
     f_os = [true_kin.frame_id(name) for name in true_kin.optical_names]
+    n_os = len(f_os)
     n = len(q)
-    tcp = np.empty((n, 3))
+    structural = held_out is not None and any(
+        x > 0 for x in (*held_out.tilt_stiffness_nm_rad, *held_out.link_bending_ei_nm2))
+    H_tool = np.empty((n, 4, 4))
     smr = np.empty((n, 3))
-    osv = np.empty((len(f_os), n, 3))
-    osa = np.empty((len(f_os), n, 3))
-    force = np.empty((n, 3))
+    H_os = np.empty((n_os, n, 4, 4))
+    osv = np.empty((n_os, n, 3))
+    R_imu = np.empty((n, 3, 3))
+    acc = np.empty((n, 3))
     rate = np.empty((n, 3))
     LOCAL, LWA = pin.ReferenceFrame.LOCAL, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
     fk, upd, vel, cacc = pin.forwardKinematics, pin.updateFramePlacement, pin.getFrameVelocity, \
         pin.getFrameClassicalAcceleration
+    os_items = list(enumerate(f_os))
     for k in range(n):
         fk(model, data, q[k], v[k], a[k])
-        tcp[k] = upd(model, data, f_tool).translation
+        H_tool[k] = upd(model, data, f_tool).homogeneous
         smr[k] = upd(model, data, f_smr).translation
-        for i, fid in enumerate(f_os):
-            osa[i, k] = upd(model, data, fid).rotation[:, 0]
+        for i, fid in os_items:
+            H_os[i, k] = upd(model, data, fid).homogeneous
             osv[i, k] = vel(model, data, fid, LWA).linear
-        R = upd(model, data, f_imu).rotation
-        force[k] = cacc(model, data, f_imu, LOCAL).linear - R.T @ GRAVITY
+        R_imu[k] = upd(model, data, f_imu).rotation
+        acc[k] = cacc(model, data, f_imu, LOCAL).linear
         rate[k] = vel(model, data, f_imu, LOCAL).angular
+    # R^T g per sample (R^T of a column-major R is row-major)
+    force = acc - _batched_matvec(np.swapaxes(R_imu, -1, -2), GRAVITY, fortran=False)
+    tcp = H_tool[:, :3, 3].copy()
+    osa = np.ascontiguousarray(H_os[:, :, :3, 0])
     if held_out is None:
         return DenseKinematics(t=states.t[::step], tcp=tcp, smr=smr, os_velocity=osv, os_axis=osa,
                                imu_force=force, imu_rate=rate)
     t = states.t[::step]
-    rot = np.empty((n, 3, 3))
-    structural = any(x > 0 for x in (*held_out.tilt_stiffness_nm_rad, *held_out.link_bending_ei_nm2))
-    n_os = len(f_os)
-    origins = np.empty((n, 7, 3))
-    axes = np.empty((n, 6, 3))
-    moments = np.empty((n, 6, 3))
-    os_pos = np.empty((n, n_os, 3))
-    flange = true_kin.frame_id("flange")
+    if not structural:
+        return DenseKinematics(t=t, tcp=tcp, smr=smr, os_velocity=osv, os_axis=osa, imu_force=force,
+                               imu_rate=rate, tool_rot=np.ascontiguousarray(H_tool[:, :3, :3]))
+    # the placements where the pass above left them (its last sample): see the docstring
+    H_last = np.empty((7, 4, 4))
+    for j, M in enumerate(data.oMi.tolist()[1:7]):
+        H_last[j] = M.homogeneous
+    H_last[6] = pin.updateFramePlacement(model, data, true_kin.frame_id("flange")).homogeneous
+    f_joint = np.empty((n, 6, 3))
     rnea = pin.rnea
     for k in range(n):
-        if not structural:
-            fk(model, data, q[k])
-            rot[k] = upd(model, data, f_tool).rotation
-            continue
-        rnea(model, data, q[k], v[k], a[k])   # also the placements; data.f: joint forces (local)
-        rot[k] = upd(model, data, f_tool).rotation
-        for j in range(6):
-            M = data.oMi[j + 1]
-            R = M.rotation
-            origins[k, j] = M.translation
-            axes[k, j] = R[:, 2]
-            moments[k, j] = R @ data.f[j + 1].angular
-        origins[k, 6] = upd(model, data, flange).translation
-        for i, fid in enumerate(f_os):
-            os_pos[k, i] = upd(model, data, fid).translation
-    if structural:
-        pts = np.concatenate([tcp[:, None], smr[:, None], os_pos], axis=1)
-        d = structural_displacement(origins, axes, moments, held_out, pts)
-        tcp = tcp + d[:, 0]
-        smr = smr + d[:, 1]
-        for i in range(n_os):
-            osv[i] += np.gradient(d[:, 2 + i], t, axis=0)
+        rnea(model, data, q[k], v[k], a[k])   # data.f: the joint forces (local frames); oMi untouched
+        Fk = f_joint[k]
+        for j, f in enumerate(data.f.tolist()[1:7]):
+            Fk[j] = f.angular
+    rot = np.ascontiguousarray(np.broadcast_to(H_tool[-1, :3, :3], (n, 3, 3)))
+    origins = np.ascontiguousarray(np.broadcast_to(H_last[:, :3, 3], (n, 7, 3)))
+    axes = np.ascontiguousarray(np.broadcast_to(H_last[:6, :3, 2], (n, 6, 3)))
+    moments = _batched_matvec(np.broadcast_to(H_last[:6, :3, :3], (n, 6, 3, 3)), f_joint, fortran=True)
+    os_pos = np.ascontiguousarray(np.broadcast_to(H_os[:, -1, :3, 3], (n, n_os, 3)))
+    pts = np.concatenate([tcp[:, None], smr[:, None], os_pos], axis=1)
+    d = structural_displacement(origins, axes, moments, held_out, pts)
+    tcp = tcp + d[:, 0]
+    smr = smr + d[:, 1]
+    for i in range(n_os):
+        osv[i] += np.gradient(d[:, 2 + i], t, axis=0)
     return DenseKinematics(t=t, tcp=tcp, smr=smr, os_velocity=osv, os_axis=osa,
                            imu_force=force, imu_rate=rate, tool_rot=rot)
