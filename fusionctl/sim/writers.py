@@ -59,15 +59,39 @@ def _rows(columns: list[list[str]], sep: str, end: str) -> bytes:
     return "".join(sep.join(row) + end for row in zip(*columns)).encode("ascii")
 
 
+def _format_rows(fmt: str, columns: list[list]) -> str:
+    """Every row of ``columns`` (Python ints/floats) through the %-format ``fmt`` in one call.
+
+    ``"%.6f" % x`` and ``"%05d" % i`` are the same strings as ``f"{x:.6f}"`` and ``f"{i:05d}"``
+    (both are CPython's float/int formatting); one ``(fmt * n) % values`` replaces n separate
+    formatting calls and joins."""
+    n = len(columns[0]) if columns else 0
+    if n == 0:
+        return ""
+    flat = [None] * (n * len(columns))
+    for i, col in enumerate(columns):
+        flat[i::len(columns)] = col
+    return (fmt * n) % tuple(flat)
+
+
+def _repr_rows(matrix: np.ndarray, sep: str, end: str) -> str:
+    """Rows of float ``matrix`` as ``sep.join(repr(x) ...) + end``, via one ``repr`` of the nested
+    list: a list's repr is its items' reprs joined by ", " in brackets, and a float's repr never
+    holds ", " or brackets, so replacing the separators gives the same text."""
+    if len(matrix) == 0:
+        return ""
+    text = repr(matrix.tolist())[2:-2]
+    return text.replace("], [", end).replace(", ", sep) + end
+
+
 def write_rtde(path: Path, timestamps: list[float], fields: dict[str, np.ndarray]) -> None:
     """The official client's CSV: ``fields[name]`` is (N, 6) for every RTDE_VECTOR_FIELDS name."""
-    cols: list[list[str]] = [[repr(t) for t in timestamps]]
-    for name in RTDE_VECTOR_FIELDS:
-        arr = fields[name]
-        for i in range(6):
-            cols.append([repr(x) for x in arr[:, i].tolist()])
+    matrix = np.empty((len(timestamps), 1 + 6 * len(RTDE_VECTOR_FIELDS)))
+    matrix[:, 0] = timestamps            # Python floats: stored and given back exactly
+    for j, name in enumerate(RTDE_VECTOR_FIELDS):
+        matrix[:, 1 + 6 * j:7 + 6 * j] = fields[name]
     head = " ".join(rtde_header()) + "\r\r\n"
-    write_bytes(path, head.encode("ascii") + _rows(cols, " ", "\r\r\n"))
+    write_bytes(path, (head + _repr_rows(matrix, " ", "\r\r\n")).encode("ascii"))
 
 
 def write_xsens(path: Path, packet_counter: np.ndarray, sample_time_fine: np.ndarray, acc: np.ndarray,
@@ -78,11 +102,12 @@ def write_xsens(path: Path, packet_counter: np.ndarray, sample_time_fine: np.nda
             "// Filter Profile: general (39.1)\n"
             "// Firmware Version: 1.8.2\n"
             "PacketCounter\tSampleTimeFine\tAcc_X\tAcc_Y\tAcc_Z\tGyr_X\tGyr_Y\tGyr_Z\n")
-    cols = [[f"{int(p):05d}" for p in packet_counter], [str(int(s)) for s in sample_time_fine]]
+    cols = [[int(p) for p in np.asarray(packet_counter).tolist()],
+            [int(x) for x in np.asarray(sample_time_fine).tolist()]]
     for arr in (acc, gyr):
         for i in range(3):
-            cols.append([f"{x:.6f}" for x in arr[:, i].tolist()])
-    write_bytes(path, head.encode("ascii") + _rows(cols, "\t", "\n"))
+            cols.append(arr[:, i].astype(float).tolist())
+    write_bytes(path, (head + _format_rows("%05d\t%d" + "\t%.6f" * 6 + "\n", cols)).encode("ascii"))
 
 
 def write_optical(path: Path, t_stamp: np.ndarray, distance_um: np.ndarray, *, rate_hz: float,
@@ -94,10 +119,11 @@ def write_optical(path: Path, t_stamp: np.ndarray, distance_um: np.ndarray, *, r
             + "".join(f"# distance{k + 1}_um: relative distance of sensor {k + 1} (frame {n}) since the first "
                       f"sample [um], positive along +x of {n}\n" for k, n in enumerate(names))
             + "time_s," + ",".join(f"distance{k + 1}_um" for k in range(len(names))) + "\n")
-    cols = [[f"{t:.6f}" for t in t_stamp.tolist()]]
+    cols = [np.asarray(t_stamp, dtype=float).tolist()]
     for k in range(distance_um.shape[1]):
-        cols.append([str(int(v)) for v in distance_um[:, k].tolist()])
-    write_bytes(path, head.encode("ascii") + _rows(cols, ",", "\n"))
+        cols.append([int(v) for v in distance_um[:, k].tolist()])
+    fmt = "%.6f" + ",%d" * distance_um.shape[1] + "\n"
+    write_bytes(path, (head + _format_rows(fmt, cols)).encode("ascii"))
 
 
 def write_tracker(path: Path, t_dev: np.ndarray, xyz_m: np.ndarray, *, rate_hz: float) -> None:
@@ -107,10 +133,8 @@ def write_tracker(path: Path, t_dev: np.ndarray, xyz_m: np.ndarray, *, rate_hz: 
             "# frame: tracker; point: SMR centre; units: s, mm; empty X/Y/Z = beam lost\n"
             "Time [s];X [mm];Y [mm];Z [mm]\n")
     mm = xyz_m * 1e3
-    lines = []
-    for t, (x, y, z) in zip(t_dev.tolist(), mm.tolist()):
-        if x != x:   # NaN: dropout
-            lines.append(f"{t:.6f};;;\n")
-        else:
-            lines.append(f"{t:.6f};{x:.4f};{y:.4f};{z:.4f}\n")
-    write_bytes(path, head.encode("ascii") + "".join(lines).encode("ascii"))
+    t = np.asarray(t_dev, dtype=float).tolist()
+    lines = _format_rows("%.6f;%.4f;%.4f;%.4f\n", [t, *(mm[:, i].tolist() for i in range(3))]).split("\n")
+    for k in np.flatnonzero(np.isnan(mm[:, 0])).tolist():   # NaN x: dropout, all fields empty
+        lines[k] = "%.6f;;;" % t[k]
+    write_bytes(path, (head + "\n".join(lines)).encode("ascii"))
