@@ -27,8 +27,8 @@ from scipy import linalg, signal
 from scipy.interpolate import CubicSpline
 
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
-from fusionctl.sim.controller import CONTROL_RATE_HZ
 from fusionctl.sim import stepping
+from fusionctl.sim.controller import CONTROL_RATE_HZ
 from fusionctl.sim.heldout import GearModel, structural_displacement
 from fusionctl.sim.spec import HeldOutConfig, JointConfig, ServoConfig
 
@@ -113,10 +113,11 @@ def joint_damping(kin: RobotKinematics, q0: np.ndarray, cfg: JointConfig) -> np.
 
 
 def simulate_joints(true_kin: RobotKinematics, t_ctrl: np.ndarray, q_cmd: np.ndarray, servo: ServoConfig,
-                    joints: JointConfig, gear: GearModel | None = None) -> JointStates:
+                    joints: JointConfig, gear: GearModel | None = None, *, reference: bool = False) -> JointStates:
     """Servo + flexible-joint dynamics over the command's span; ``gear`` (held-out physics)
     replaces the linear spring by the harmonic drive's (three-slope stiffness, hysteresis,
-    transmission error)."""
+    transmission error). ``reference``: step with the numpy loops of ``fusionctl.sim.reference``
+    (the same bits, slower; for tests and the benchmark's same-run baseline)."""
     n_sub = substeps_for(true_kin, q_cmd[0], joints)
     h = 1.0 / (CONTROL_RATE_HZ * n_sub)
     n = (len(t_ctrl) - 1) * n_sub + 1
@@ -125,22 +126,11 @@ def simulate_joints(true_kin: RobotKinematics, t_ctrl: np.ndarray, q_cmd: np.nda
     K = np.asarray(joints.stiffness_nm_rad, dtype=float)
     D = joint_damping(true_kin, q_cmd[0], joints)
     if gear is not None:
-        return _simulate_gear(true_kin, t, qm, vm, K, D, gear, n_sub, h)
-    model, data = true_kin.model, true_kin.data
-    ql = np.empty_like(qm)
-    vl = np.empty_like(qm)
-    al = np.empty_like(qm)
-    q = np.ascontiguousarray(static_equilibrium(true_kin, qm[0], K), dtype=float)
-    v = np.zeros(6)
-    tau = np.empty(6)
-    aba = pin.aba
-    drive = np.ascontiguousarray(K * qm + D * vm)   # the motor-side part of the spring-damper torque
-    # symplectic Euler: v from a(q_k, v_k), then q from the new v; the arithmetic around ABA is
-    # one compiled call per step (fusionctl.sim.stepping), q, v and tau updated in place
-    stepping.linear_torque(0, drive, K, D, q, v, tau)
-    step = stepping.linear_step
-    for k in range(n):
-        step(k, aba(model, data, q, v, tau), h, drive, K, D, q, v, tau, ql, vl, al)
+        return _simulate_gear(true_kin, t, qm, vm, K, D, gear, n_sub, h, reference)
+    q0 = static_equilibrium(true_kin, qm[0], K)
+    drive = K * qm + D * vm          # the motor-side part of the spring-damper torque, vectorised
+    loop = _reference().link_loop_linear if reference else link_loop_linear
+    ql, vl, al = loop(true_kin.model, true_kin.data, q0, drive, K, D, h)
     tau_joint = K * (qm - ql) + D * (vm - vl)
     # v_k of symplectic Euler belongs half a step before q_k; the central difference
     # (q_{k+1} - q_{k-1}) / 2h = v_k + h a_k / 2 is the velocity at q_k (the optical sensors
@@ -150,37 +140,69 @@ def simulate_joints(true_kin: RobotKinematics, t_ctrl: np.ndarray, q_cmd: np.nda
                        substeps=n_sub, stiffness=K, damping=D)
 
 
-def _simulate_gear(true_kin: RobotKinematics, t: np.ndarray, qm: np.ndarray, vm: np.ndarray, K: np.ndarray,
-                   D: np.ndarray, gear: GearModel, n_sub: int, h: float) -> JointStates:
-    """The link dynamics through a harmonic drive: tau = spring(d) + T_h z + D d', with
-    d = q_m + TE(q_m) - q_l (the gear's output angle minus the link's), z the Dahl state."""
-    te, ted = gear.transmission_error(qm, vm)
-    qo, vo = qm + te, vm + ted              # the gear's output side before the elasticity
-    model, data = true_kin.model, true_kin.data
-    n = len(t)
-    q = qo[0].copy()
-    for _ in range(50):                     # static equilibrium: spring(q_o - q_l) = G(q_l), z = 0
-        q_new = qo[0] - gear.deflection(true_kin.gravity_torque(q))
-        if np.max(np.abs(q_new - q)) < 1e-15:
-            break
-        q = q_new
+def _reference():
+    from fusionctl.sim import reference
+
+    return reference
+
+
+def link_loop_linear(model, data, q0: np.ndarray, drive: np.ndarray, K: np.ndarray, D: np.ndarray,
+                     h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Symplectic Euler of M(q) q'' + C q' + G = drive - K q - D q' from (q0, 0): v from
+    a(q_k, v_k), then q from the new v. (q_l, v_l, a_l) on every step. The arithmetic around
+    ABA is one compiled call per step (``fusionctl.sim.stepping``), q, v, tau updated in place."""
+    n = len(drive)
+    ql, vl, al = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6))
+    q = np.array(q0, dtype=float)
+    v = np.zeros(6)
+    tau = np.empty(6)
+    drive = np.ascontiguousarray(drive, dtype=float)
+    K, D = np.ascontiguousarray(K, dtype=float), np.ascontiguousarray(D, dtype=float)
+    stepping.linear_torque(0, drive, K, D, q, v, tau)
+    aba, step = pin.aba, stepping.linear_step
+    for k in range(n):
+        step(k, aba(model, data, q, v, tau), h, drive, K, D, q, v, tau, ql, vl, al)
+    return ql, vl, al
+
+
+def link_loop_gear(model, data, q0: np.ndarray, qo: np.ndarray, vo: np.ndarray, gear: GearModel, D: np.ndarray,
+                   h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The same through the harmonic drive: per step d = q_o - q_l, z = dahl_step(z, d - d_prev),
+    torque = spring(d) + T_h z + D (v_o - v), a = ABA, then symplectic Euler; all but ABA in one
+    compiled call. (q_l, v_l, a_l, torque) on every step."""
+    n = len(qo)
+    q = np.array(q0, dtype=float)
     v = np.zeros(6)
     z = np.zeros(6)
-    q = np.ascontiguousarray(q, dtype=float)
+    qo, vo = np.ascontiguousarray(qo, dtype=float), np.ascontiguousarray(vo, dtype=float)
     d_prev = qo[0] - q
-    # per step: d = q_o - q_l, z = dahl_step(z, d - d_prev), torque = spring(d) + T_h z + D (v_o - v),
-    # a = ABA, then symplectic Euler; all but ABA in one compiled call (fusionctl.sim.stepping)
     P = np.ascontiguousarray(np.vstack([gear.K1, gear.K2, gear.K3, gear.T1, gear.T2, gear.d1, gear.d2,
                                         gear.hysteresis_torque, D]), dtype=float)
-    qo, vo = np.ascontiguousarray(qo), np.ascontiguousarray(vo)
     out = np.empty((4, n, 6))
-    ql, vl, al, tau = out
     torque = np.empty(6)
     sigma = float(gear.hysteresis_sigma)
     stepping.gear_torque(0, qo, vo, q, v, z, d_prev, P, sigma, torque)
     aba, step = pin.aba, stepping.gear_step
     for k in range(n):
         step(k, aba(model, data, q, v, torque), h, qo, vo, q, v, z, d_prev, P, sigma, torque, out)
+    ql, vl, al, tau = out
+    return ql, vl, al, tau
+
+
+def _simulate_gear(true_kin: RobotKinematics, t: np.ndarray, qm: np.ndarray, vm: np.ndarray, K: np.ndarray,
+                   D: np.ndarray, gear: GearModel, n_sub: int, h: float, reference: bool = False) -> JointStates:
+    """The link dynamics through a harmonic drive: tau = spring(d) + T_h z + D d', with
+    d = q_m + TE(q_m) - q_l (the gear's output angle minus the link's), z the Dahl state."""
+    te, ted = gear.transmission_error(qm, vm)
+    qo, vo = qm + te, vm + ted              # the gear's output side before the elasticity
+    q = qo[0].copy()
+    for _ in range(50):                     # static equilibrium: spring(q_o - q_l) = G(q_l), z = 0
+        q_new = qo[0] - gear.deflection(true_kin.gravity_torque(q))
+        if np.max(np.abs(q_new - q)) < 1e-15:
+            break
+        q = q_new
+    loop = _reference().link_loop_gear if reference else link_loop_gear
+    ql, vl, al, tau = loop(true_kin.model, true_kin.data, q, qo, vo, gear, D, h)
     return JointStates(t=t, q_motor=qm, qd_motor=vm, q_link=ql, qd_link=vl + 0.5 * h * al, qdd_link=al,
                        tau_joint=tau, substeps=n_sub, stiffness=K, damping=D)
 
