@@ -94,6 +94,8 @@ class RunTimings:
     sensors: float = 0.0
     writing: float = 0.0
     world_s: float = 0.0
+    wall: float = 0.0        # wall seconds of the whole run (perf_counter)
+    recording_s: float = 0.0  # span of the robot log (s): the run's length as a recording
 
     def as_dict(self) -> dict[str, float]:
         return dataclasses.asdict(self)
@@ -127,10 +129,18 @@ def _matrix(T: np.ndarray) -> list[list[float]]:
     return [[float(x) for x in row] for row in np.asarray(T)]
 
 
-def simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path) -> RunTimings:
+def simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path, *,
+                 reference: bool = False) -> RunTimings:
     """Simulate ``run`` and write its run folder (raw/, run.toml, truth/truth.parquet,
-    truth/simulation.toml) into ``run_dir``."""
+    truth/simulation.toml) into ``run_dir``. ``reference``: with the loops the fast paths
+    replaced (``fusionctl.sim.reference``; the same bytes, for the benchmark's baseline)."""
     tm = RunTimings()
+    wall0 = time.perf_counter()
+    dense_of, w = dynamics.dense_kinematics, writers
+    if reference:
+        from fusionctl.sim import reference as ref
+
+        dense_of, w = ref.dense_kinematics, ref
     rseed = run_seed(spec.seed, run.name)
     clocks = spec.clocks
     pre = post = clocks.start_skew_max_s + MARGIN_S
@@ -142,9 +152,9 @@ def simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path) 
     cmd = controller.plan_command(spec, run, ctrl_kin, pre, post)
     t1 = time.process_time()
     gear = heldout.gear_model(spec.held_out, spec.joints.stiffness_nm_rad, ho) if ho is not None else None
-    states = dynamics.simulate_joints(true_kin, cmd.t, cmd.q, spec.servo, spec.joints, gear)
+    states = dynamics.simulate_joints(true_kin, cmd.t, cmd.q, spec.servo, spec.joints, gear, reference=reference)
     t2 = time.process_time()
-    dense = dynamics.dense_kinematics(true_kin, states, spec.held_out if ho is not None else None)
+    dense = dense_of(true_kin, states, spec.held_out if ho is not None else None)
     t3 = time.process_time()
     tm.plan, tm.dynamics, tm.kinematics, tm.world_s = t1 - t0, t2 - t1, t3 - t2, float(cmd.t[-1])
 
@@ -189,16 +199,16 @@ def simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path) 
     raw = run_dir / "raw"
     raw.mkdir(parents=True, exist_ok=True)
     imu_name = f"MT_{spec.imu.device_id}-000.txt"
-    writers.write_rtde(raw / "rtde.csv", timestamps, {
+    w.write_rtde(raw / "rtde.csv", timestamps, {
         "target_q": tq, "target_qd": tqd, "target_qdd": tqdd, "target_current": target_current,
         "target_moment": moment, "actual_q": enc.actual_q, "actual_qd": enc.actual_qd,
         "actual_current": enc.actual_current, "actual_TCP_pose": actual_pose, "actual_TCP_speed": actual_speed,
         "target_TCP_pose": target_pose})
-    writers.write_xsens(raw / imu_name, imu.packet_counter, imu.sample_time_fine, imu.acc, imu.gyr,
+    w.write_xsens(raw / imu_name, imu.packet_counter, imu.sample_time_fine, imu.acc, imu.gyr,
                         rate_hz=spec.imu.rate_hz)
-    writers.write_optical(raw / "optical.csv", opt.t_stamp, opt.distance_um, rate_hz=spec.optical.rate_hz,
+    w.write_optical(raw / "optical.csv", opt.t_stamp, opt.distance_um, rate_hz=spec.optical.rate_hz,
                           names=true_kin.optical_names)
-    writers.write_tracker(raw / "tracker.csv", rec_trk.t_dev, trk.xyz_m, rate_hz=spec.tracker.rate_hz)
+    w.write_tracker(raw / "tracker.csv", rec_trk.t_dev, trk.xyz_m, rate_hz=spec.tracker.rate_hz)
     truth_dir = run_dir / TRUTH_DIR
     truth_dir.mkdir(parents=True, exist_ok=True)
     _write_truth(truth_dir / "truth.parquet", spec, world, cmd, states, dense, rows, fine, t_ns, t_ref0,
@@ -207,6 +217,8 @@ def simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path) 
     write_run_toml(run_dir, _run_doc(spec, run, rseed, imu_name))
     write_text(truth_dir / "simulation.toml", _simulation_toml(spec, rseed))
     tm.writing = time.process_time() - t4
+    tm.wall = time.perf_counter() - wall0
+    tm.recording_s = float(t_ns[-1] - t_ns[0]) / NS
     return tm
 
 

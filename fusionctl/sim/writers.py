@@ -40,6 +40,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 
 from fusionctl import __version__
 from fusionctl.io.atomic import write_bytes
@@ -75,13 +76,30 @@ def _format_rows(fmt: str, columns: list[list]) -> str:
 
 
 def _repr_rows(matrix: np.ndarray, sep: str, end: str) -> str:
-    """Rows of float ``matrix`` as ``sep.join(repr(x) ...) + end``, via one ``repr`` of the nested
-    list: a list's repr is its items' reprs joined by ", " in brackets, and a float's repr never
-    holds ", " or brackets, so replacing the separators gives the same text."""
-    if len(matrix) == 0:
+    """Rows of float ``matrix`` as ``sep.join(repr(x) ...) + end``, formatted in bulk.
+
+    ``repr`` of a float is the shortest decimal string that reads back as the same float (the
+    closest such string); polars' float-to-string cast produces the same shortest digits and,
+    for 1e-4 <= |x| < 1e16 and zeros, the same positional layout as ``repr`` (``123.0``,
+    ``-0.0``, ``0.000123``). Outside that range (where ``repr`` switches to ``1e-05`` style)
+    and for nan/inf the value is formatted by ``repr`` itself. About ten times faster than
+    ``repr`` per value; tests/stages/test_heldout_fast_paths.py compares the bytes with the
+    value-by-value writer on awkward values, and ``fusionctl bench simulate`` on every run."""
+    n, m = matrix.shape
+    if n == 0:
         return ""
-    text = repr(matrix.tolist())[2:-2]
-    return text.replace("], [", end).replace(", ", sep) + end
+    cols = []
+    for j in range(m):
+        x = np.ascontiguousarray(matrix[:, j], dtype=float)
+        ax = np.abs(x)
+        with np.errstate(invalid="ignore"):
+            own = np.flatnonzero(~(((ax >= 1e-4) & (ax < 1e16)) | (x == 0.0)))
+        col = pl.Series(f"c{j}", x).cast(pl.String)
+        if len(own):
+            col = col.scatter(own, [repr(v) for v in x[own].tolist()])
+        cols.append(col)
+    return pl.DataFrame(cols).write_csv(include_header=False, separator=sep, line_terminator=end,
+                                        quote_style="never")
 
 
 def write_rtde(path: Path, timestamps: list[float], fields: dict[str, np.ndarray]) -> None:
