@@ -9,7 +9,9 @@ change replaced (fusionctl.sim.reference), its bytes checked identical to the fa
 ``floor``: what the run cannot avoid while its outputs stay byte-identical, timed bare: the
 Pinocchio calls it must make (ABA per integration step, forwardKinematics per 2 kHz sample,
 RNEA per sample with held-out structure, from Python, as there is no batch API for them) and
-Python's shortest-repr formatting of the RTDE floats (the format is ``repr``). CPU seconds
+the bulk formatting of as many RTDE floats (``rtde_python_repr`` is ``repr`` of them, what the
+format is defined by). ``*_vs_bare_*``: a stage over its bare Pinocchio calls; the rest is
+reading results out of Pinocchio (about 0.5-1 us per value read, ten reads per sample). CPU seconds
 (``process_time``), medians of repetitions; the machine is shared, so read the ratios. The
 first run of a process also pays numba's import and start-up (compiled stepping): reported
 apart, from a fresh process, once per worker.
@@ -35,7 +37,7 @@ import numpy as np
 import pinocchio as pin
 
 from fusionctl.sim import load_simulate_spec, parse_simulate, select_runs, simulate_campaign, simulate_run
-from fusionctl.sim import controller, dynamics
+from fusionctl.sim import controller, dynamics, writers
 from fusionctl.sim.campaign import MARGIN_S, campaign_world, run_world
 from fusionctl.sim.controller import CONTROL_RATE_HZ
 from fusionctl.sim.dynamics import substeps_for
@@ -95,9 +97,11 @@ def _floors(spec, run) -> dict[str, float]:
     n_rows = len(cmd.t) - int(round(pre * CONTROL_RATE_HZ)) * 2
     floats = np.random.default_rng(0).normal(0.0, 1.0, (n_rows, 67))
     t3 = time.process_time()
-    repr(floats.tolist())
+    writers.repr_rows(floats, " ", "\r\r\n")
     t4 = time.process_time()
-    return {"aba_s": t1 - t0, "kinematics_s": t2 - t1, "rtde_repr_s": t4 - t3,
+    repr(floats.tolist())
+    t5 = time.process_time()
+    return {"aba_s": t1 - t0, "kinematics_s": t2 - t1, "rtde_format_s": t4 - t3, "rtde_python_repr_s": t5 - t4,
             "steps": n_steps, "dense": n_dense, "structural": structural}
 
 
@@ -142,7 +146,7 @@ def _profile_run(realism: str, reps: int, tmp: Path) -> dict:
     med = lambda xs: statistics.median(xs)  # noqa: E731
     cpu = [sum(getattr(t, k) for k in STAGES) for t in fast]
     cpu_before = [sum(getattr(t, k) for k in STAGES) for t in before]
-    floor = [f["aba_s"] + f["kinematics_s"] + f["rtde_repr_s"] for f in floors]
+    floor = [f["aba_s"] + f["kinematics_s"] + f["rtde_format_s"] for f in floors]
     per6 = 6.0 / fast[0].recording_s
     p = f"run_{realism.replace('-', '_')}"
     return {
@@ -162,7 +166,11 @@ def _profile_run(realism: str, reps: int, tmp: Path) -> dict:
         f"{p}_floor_cpu_s_per_6s_run": round(med(floor) * per6, 3),
         f"{p}_floor_split_cpu_s": {"pinocchio_aba": round(med([f["aba_s"] for f in floors]), 3),
                                    "pinocchio_fk_rnea": round(med([f["kinematics_s"] for f in floors]), 3),
-                                   "rtde_float_repr": round(med([f["rtde_repr_s"] for f in floors]), 3)},
+                                   "rtde_bulk_format": round(med([f["rtde_format_s"] for f in floors]), 3)},
+        f"{p}_rtde_python_repr_cpu_s": round(med([f["rtde_python_repr_s"] for f in floors]), 3),
+        f"{p}_dynamics_vs_bare_aba": round(med([t.dynamics for t in fast]) / med([f["aba_s"] for f in floors]), 2),
+        f"{p}_kinematics_vs_bare_fk_rnea": round(med([t.kinematics for t in fast])
+                                                 / med([f["kinematics_s"] for f in floors]), 2),
         f"{p}_integration_steps": floors[0]["steps"],
         f"{p}_dense_samples": floors[0]["dense"],
         f"{p}_vs_floor": round(med(cpu) / med(floor), 2),

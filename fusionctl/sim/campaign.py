@@ -136,11 +136,11 @@ def simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path, 
     replaced (``fusionctl.sim.reference``; the same bytes, for the benchmark's baseline)."""
     tm = RunTimings()
     wall0 = time.perf_counter()
-    dense_of, w = dynamics.dense_kinematics, writers
+    dense_of, w, loops = dynamics.dense_kinematics, writers, None
     if reference:
-        from fusionctl.sim import reference as ref
+        import fusionctl.sim.reference as ref
 
-        dense_of, w = ref.dense_kinematics, ref
+        dense_of, w, loops = ref.dense_kinematics, ref, ref
     rseed = run_seed(spec.seed, run.name)
     clocks = spec.clocks
     pre = post = clocks.start_skew_max_s + MARGIN_S
@@ -152,7 +152,7 @@ def simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path, 
     cmd = controller.plan_command(spec, run, ctrl_kin, pre, post)
     t1 = time.process_time()
     gear = heldout.gear_model(spec.held_out, spec.joints.stiffness_nm_rad, ho) if ho is not None else None
-    states = dynamics.simulate_joints(true_kin, cmd.t, cmd.q, spec.servo, spec.joints, gear, reference=reference)
+    states = dynamics.simulate_joints(true_kin, cmd.t, cmd.q, spec.servo, spec.joints, gear, loops=loops)
     t2 = time.process_time()
     dense = dense_of(true_kin, states, spec.held_out if ho is not None else None)
     t3 = time.process_time()

@@ -20,6 +20,7 @@ The encoders measure q_m; q_m - q_l is the deflection they do not see.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -27,7 +28,7 @@ from scipy import linalg, signal
 from scipy.interpolate import CubicSpline
 
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
-from fusionctl.sim import stepping
+import fusionctl.sim.stepping as stepping
 from fusionctl.sim.controller import CONTROL_RATE_HZ
 from fusionctl.sim.heldout import GearModel, structural_displacement
 from fusionctl.sim.spec import HeldOutConfig, JointConfig, ServoConfig
@@ -113,11 +114,12 @@ def joint_damping(kin: RobotKinematics, q0: np.ndarray, cfg: JointConfig) -> np.
 
 
 def simulate_joints(true_kin: RobotKinematics, t_ctrl: np.ndarray, q_cmd: np.ndarray, servo: ServoConfig,
-                    joints: JointConfig, gear: GearModel | None = None, *, reference: bool = False) -> JointStates:
+                    joints: JointConfig, gear: GearModel | None = None, *, loops: Any = None) -> JointStates:
     """Servo + flexible-joint dynamics over the command's span; ``gear`` (held-out physics)
     replaces the linear spring by the harmonic drive's (three-slope stiffness, hysteresis,
-    transmission error). ``reference``: step with the numpy loops of ``fusionctl.sim.reference``
-    (the same bits, slower; for tests and the benchmark's same-run baseline)."""
+    transmission error). ``loops``: a namespace with ``link_loop_linear``/``link_loop_gear`` to step
+    with instead of this module's (``fusionctl.sim.reference``: the numpy loops these replaced,
+    the same bits, slower; for tests and the benchmark's same-run baseline)."""
     n_sub = substeps_for(true_kin, q_cmd[0], joints)
     h = 1.0 / (CONTROL_RATE_HZ * n_sub)
     n = (len(t_ctrl) - 1) * n_sub + 1
@@ -126,10 +128,10 @@ def simulate_joints(true_kin: RobotKinematics, t_ctrl: np.ndarray, q_cmd: np.nda
     K = np.asarray(joints.stiffness_nm_rad, dtype=float)
     D = joint_damping(true_kin, q_cmd[0], joints)
     if gear is not None:
-        return _simulate_gear(true_kin, t, qm, vm, K, D, gear, n_sub, h, reference)
+        return _simulate_gear(true_kin, t, qm, vm, K, D, gear, n_sub, h, loops)
     q0 = static_equilibrium(true_kin, qm[0], K)
     drive = K * qm + D * vm          # the motor-side part of the spring-damper torque, vectorised
-    loop = _reference().link_loop_linear if reference else link_loop_linear
+    loop = link_loop_linear if loops is None else loops.link_loop_linear
     ql, vl, al = loop(true_kin.model, true_kin.data, q0, drive, K, D, h)
     tau_joint = K * (qm - ql) + D * (vm - vl)
     # v_k of symplectic Euler belongs half a step before q_k; the central difference
@@ -138,12 +140,6 @@ def simulate_joints(true_kin: RobotKinematics, t_ctrl: np.ndarray, q_cmd: np.nda
     return JointStates(t=t, q_motor=qm, qd_motor=vm, q_link=ql, qd_link=vl + 0.5 * h * al, qdd_link=al,
                        tau_joint=tau_joint,
                        substeps=n_sub, stiffness=K, damping=D)
-
-
-def _reference():
-    from fusionctl.sim import reference
-
-    return reference
 
 
 def link_loop_linear(model, data, q0: np.ndarray, drive: np.ndarray, K: np.ndarray, D: np.ndarray,
@@ -190,7 +186,7 @@ def link_loop_gear(model, data, q0: np.ndarray, qo: np.ndarray, vo: np.ndarray, 
 
 
 def _simulate_gear(true_kin: RobotKinematics, t: np.ndarray, qm: np.ndarray, vm: np.ndarray, K: np.ndarray,
-                   D: np.ndarray, gear: GearModel, n_sub: int, h: float, reference: bool = False) -> JointStates:
+                   D: np.ndarray, gear: GearModel, n_sub: int, h: float, loops: Any = None) -> JointStates:
     """The link dynamics through a harmonic drive: tau = spring(d) + T_h z + D d', with
     d = q_m + TE(q_m) - q_l (the gear's output angle minus the link's), z the Dahl state."""
     te, ted = gear.transmission_error(qm, vm)
@@ -201,7 +197,7 @@ def _simulate_gear(true_kin: RobotKinematics, t: np.ndarray, qm: np.ndarray, vm:
         if np.max(np.abs(q_new - q)) < 1e-15:
             break
         q = q_new
-    loop = _reference().link_loop_gear if reference else link_loop_gear
+    loop = link_loop_gear if loops is None else loops.link_loop_gear
     ql, vl, al, tau = loop(true_kin.model, true_kin.data, q, qo, vo, gear, D, h)
     return JointStates(t=t, q_motor=qm, qd_motor=vm, q_link=ql, qd_link=vl + 0.5 * h * al, qdd_link=al,
                        tau_joint=tau, substeps=n_sub, stiffness=K, damping=D)

@@ -75,7 +75,7 @@ def _format_rows(fmt: str, columns: list[list]) -> str:
     return (fmt * n) % tuple(flat)
 
 
-def _repr_rows(matrix: np.ndarray, sep: str, end: str) -> str:
+def repr_rows(matrix: np.ndarray, sep: str, end: str) -> str:
     """Rows of float ``matrix`` as ``sep.join(repr(x) ...) + end``, formatted in bulk.
 
     ``repr`` of a float is the shortest decimal string that reads back as the same float (the
@@ -109,7 +109,7 @@ def write_rtde(path: Path, timestamps: list[float], fields: dict[str, np.ndarray
     for j, name in enumerate(RTDE_VECTOR_FIELDS):
         matrix[:, 1 + 6 * j:7 + 6 * j] = fields[name]
     head = " ".join(rtde_header()) + "\r\r\n"
-    write_bytes(path, (head + _repr_rows(matrix, " ", "\r\r\n")).encode("ascii"))
+    write_bytes(path, (head + repr_rows(matrix, " ", "\r\r\n")).encode("ascii"))
 
 
 def write_xsens(path: Path, packet_counter: np.ndarray, sample_time_fine: np.ndarray, acc: np.ndarray,

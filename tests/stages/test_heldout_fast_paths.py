@@ -44,7 +44,7 @@ def states(request):
     kin = world.true_kinematics()
     args = (cmd.t[:N_CTRL], cmd.q[:N_CTRL], spec.servo, spec.joints, gear)
     fast = dynamics.simulate_joints(kin, *args)
-    slow = dynamics.simulate_joints(world.true_kinematics(), *args, reference=True)
+    slow = dynamics.simulate_joints(world.true_kinematics(), *args, loops=reference)
     return spec, world, fast, slow
 
 
