@@ -15,6 +15,8 @@ from scipy.linalg.lapack import dgesv
 from fusionctl.core.kinematics import FRAMES_LOCAL, RobotKinematics
 
 MAX_STEP_RAD = 0.2   # largest joint step per iteration: keeps Newton on the current branch for far targets
+_EYE6 = np.eye(6)
+_EYE6.setflags(write=False)
 
 
 class IKFailure(ValueError):
@@ -38,19 +40,19 @@ def solve_ik(kin: RobotKinematics, T_target: np.ndarray, q0: np.ndarray, *, fram
     fid = kin.frame_id(frame)
     target = pin.SE3(np.asarray(T_target[:3, :3], float), np.asarray(T_target[:3, 3], float))
     q = np.array(q0, dtype=float)
-    eye = np.eye(6)
+    damped = damping * _EYE6   # per call, not per iteration (the same array every step)
     for _ in range(max_iter):
         pin.forwardKinematics(model, data, q)
         err = pin.log6(pin.updateFramePlacement(model, data, fid).actInv(target)).vector
         if err @ err < tol * tol:
             return q
         J = pin.computeFrameJacobian(model, data, q, fid, FRAMES_LOCAL)
-        _, _, dq, info = dgesv(J @ J.T + damping * eye, err)   # LAPACK directly: the 6x6 solve is the hot path
+        _, _, dq, info = dgesv(J @ J.T + damped, err)   # LAPACK directly: the 6x6 solve is the hot path
         if info != 0:
             raise IKFailure(f"singular Jacobian at q = {np.round(q, 4).tolist()} rad", q=q,
                             position=target.translation.copy(), singular=True)
         dq = J.T @ dq
-        step = np.max(np.abs(dq))
+        step = np.abs(dq).max()   # the method: np.max's Python wrapper cost more than the reduction
         if step > MAX_STEP_RAD:
             dq *= MAX_STEP_RAD / step
         q = q + dq
