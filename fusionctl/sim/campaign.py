@@ -26,6 +26,7 @@ import pinocchio as pin
 import polars as pl
 import tomli_w
 from scipy.spatial.transform import Rotation
+from threadpoolctl import threadpool_limits
 
 import fusionctl.sim.controller as controller
 import fusionctl.sim.dynamics as dynamics
@@ -133,9 +134,21 @@ def simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path, 
                  reference: bool = False) -> RunTimings:
     """Simulate ``run`` and write its run folder (raw/, run.toml, truth/truth.parquet,
     truth/simulation.toml) into ``run_dir``. ``reference``: with the loops the fast paths
-    replaced (``fusionctl.sim.reference``; the same bytes, for the benchmark's baseline)."""
+    replaced (``fusionctl.sim.reference``; the same bytes, for the benchmark's baseline).
+
+    One BLAS thread: the simulator's linear algebra is 3x3 to 6x6 (and a banded spline solve);
+    OpenBLAS's extra threads did no useful work there but spun after each call, costing about
+    0.05 CPU-s per run (and wall on a 2-core machine). The limiter's own cost is in ``plan``."""
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    with threadpool_limits(limits=1, user_api="blas"):
+        tm = _simulate_run(spec, world, run, run_dir, reference)
+    tm.plan += (time.process_time() - cpu0) - (tm.plan + tm.dynamics + tm.kinematics + tm.sensors + tm.writing)
+    tm.wall = time.perf_counter() - wall0
+    return tm
+
+
+def _simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path, reference: bool) -> RunTimings:
     tm = RunTimings()
-    wall0 = time.perf_counter()
     dense_of, w, loops = dynamics.dense_kinematics, writers, None
     if reference:
         import fusionctl.sim.reference as ref
@@ -217,7 +230,6 @@ def simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path, 
     write_run_toml(run_dir, _run_doc(spec, run, rseed, imu_name))
     write_text(truth_dir / "simulation.toml", _simulation_toml(spec, rseed))
     tm.writing = time.process_time() - t4
-    tm.wall = time.perf_counter() - wall0
     tm.recording_s = float(t_ns[-1] - t_ns[0]) / NS
     return tm
 
