@@ -11,6 +11,7 @@ Atomicity: the whole output folder is built beside its final name and renamed at
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import fnmatch
 import hashlib
@@ -138,9 +139,11 @@ def simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path, 
 
     One BLAS thread: the simulator's linear algebra is 3x3 to 6x6 (and a banded spline solve);
     OpenBLAS's extra threads did no useful work there but spun after each call, costing about
-    0.05 CPU-s per run (and wall on a 2-core machine). The limiter's own cost is in ``plan``."""
+    0.05 CPU-s per run (and wall on a 2-core machine). The limiter's own cost is in ``plan``;
+    ``reference`` runs without it (the code before, in full)."""
     cpu0, wall0 = time.process_time(), time.perf_counter()
-    with threadpool_limits(limits=1, user_api="blas"):
+    # the reference run is the code before this change in full: BLAS threads as they were
+    with contextlib.nullcontext() if reference else threadpool_limits(limits=1, user_api="blas"):
         tm = _simulate_run(spec, world, run, run_dir, reference)
     tm.plan += (time.process_time() - cpu0) - (tm.plan + tm.dynamics + tm.kinematics + tm.sensors + tm.writing)
     tm.wall = time.perf_counter() - wall0
