@@ -20,6 +20,7 @@ The encoders measure q_m; q_m - q_l is the deflection they do not see.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -27,8 +28,9 @@ from scipy import linalg, signal
 from scipy.interpolate import CubicSpline
 
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
+import fusionctl.sim.stepping as stepping
 from fusionctl.sim.controller import CONTROL_RATE_HZ
-from fusionctl.sim.heldout import GearModel, dahl_step, structural_displacement
+from fusionctl.sim.heldout import GearModel, structural_displacement
 from fusionctl.sim.spec import HeldOutConfig, JointConfig, ServoConfig
 
 DENSE_RATE_HZ = 2000.0   # rate of the sensor-side kinematics (the MTi's internal sampling)
@@ -112,10 +114,12 @@ def joint_damping(kin: RobotKinematics, q0: np.ndarray, cfg: JointConfig) -> np.
 
 
 def simulate_joints(true_kin: RobotKinematics, t_ctrl: np.ndarray, q_cmd: np.ndarray, servo: ServoConfig,
-                    joints: JointConfig, gear: GearModel | None = None) -> JointStates:
+                    joints: JointConfig, gear: GearModel | None = None, *, loops: Any = None) -> JointStates:
     """Servo + flexible-joint dynamics over the command's span; ``gear`` (held-out physics)
     replaces the linear spring by the harmonic drive's (three-slope stiffness, hysteresis,
-    transmission error)."""
+    transmission error). ``loops``: a namespace with ``link_loop_linear``/``link_loop_gear`` to step
+    with instead of this module's (``fusionctl.sim.reference``: the numpy loops these replaced,
+    the same bits, slower; for tests and the benchmark's same-run baseline)."""
     n_sub = substeps_for(true_kin, q_cmd[0], joints)
     h = 1.0 / (CONTROL_RATE_HZ * n_sub)
     n = (len(t_ctrl) - 1) * n_sub + 1
@@ -124,22 +128,11 @@ def simulate_joints(true_kin: RobotKinematics, t_ctrl: np.ndarray, q_cmd: np.nda
     K = np.asarray(joints.stiffness_nm_rad, dtype=float)
     D = joint_damping(true_kin, q_cmd[0], joints)
     if gear is not None:
-        return _simulate_gear(true_kin, t, qm, vm, K, D, gear, n_sub, h)
-    model, data = true_kin.model, true_kin.data
-    ql = np.empty_like(qm)
-    vl = np.empty_like(qm)
-    al = np.empty_like(qm)
-    q = static_equilibrium(true_kin, qm[0], K)
-    v = np.zeros(6)
-    aba = pin.aba
+        return _simulate_gear(true_kin, t, qm, vm, K, D, gear, n_sub, h, loops)
+    q0 = static_equilibrium(true_kin, qm[0], K)
     drive = K * qm + D * vm          # the motor-side part of the spring-damper torque, vectorised
-    for k in range(n):               # symplectic Euler: v from a(q_k, v_k), then q from the new v
-        a = aba(model, data, q, v, drive[k] - K * q - D * v)
-        ql[k] = q
-        vl[k] = v
-        al[k] = a
-        v = v + h * a
-        q = q + h * v
+    loop = link_loop_linear if loops is None else loops.link_loop_linear
+    ql, vl, al = loop(true_kin.model, true_kin.data, q0, drive, K, D, h)
     tau_joint = K * (qm - ql) + D * (vm - vl)
     # v_k of symplectic Euler belongs half a step before q_k; the central difference
     # (q_{k+1} - q_{k-1}) / 2h = v_k + h a_k / 2 is the velocity at q_k (the optical sensors
@@ -149,34 +142,63 @@ def simulate_joints(true_kin: RobotKinematics, t_ctrl: np.ndarray, q_cmd: np.nda
                        substeps=n_sub, stiffness=K, damping=D)
 
 
+def link_loop_linear(model, data, q0: np.ndarray, drive: np.ndarray, K: np.ndarray, D: np.ndarray,
+                     h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Symplectic Euler of M(q) q'' + C q' + G = drive - K q - D q' from (q0, 0): v from
+    a(q_k, v_k), then q from the new v. (q_l, v_l, a_l) on every step. The arithmetic around
+    ABA is one compiled call per step (``fusionctl.sim.stepping``), q, v, tau updated in place."""
+    n = len(drive)
+    ql, vl, al = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6))
+    q = np.array(q0, dtype=float)
+    v = np.zeros(6)
+    tau = np.empty(6)
+    drive = np.ascontiguousarray(drive, dtype=float)
+    K, D = np.ascontiguousarray(K, dtype=float), np.ascontiguousarray(D, dtype=float)
+    stepping.linear_torque(0, drive, K, D, q, v, tau)
+    aba, step = pin.aba, stepping.linear_step
+    for k in range(n):
+        step(k, aba(model, data, q, v, tau), h, drive, K, D, q, v, tau, ql, vl, al)
+    return ql, vl, al
+
+
+def link_loop_gear(model, data, q0: np.ndarray, qo: np.ndarray, vo: np.ndarray, gear: GearModel, D: np.ndarray,
+                   h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The same through the harmonic drive: per step d = q_o - q_l, z = dahl_step(z, d - d_prev),
+    torque = spring(d) + T_h z + D (v_o - v), a = ABA, then symplectic Euler; all but ABA in one
+    compiled call. (q_l, v_l, a_l, torque) on every step."""
+    n = len(qo)
+    q = np.array(q0, dtype=float)
+    v = np.zeros(6)
+    z = np.zeros(6)
+    qo, vo = np.ascontiguousarray(qo, dtype=float), np.ascontiguousarray(vo, dtype=float)
+    d_prev = qo[0] - q
+    P = np.ascontiguousarray(np.vstack([gear.K1, gear.K2, gear.K3, gear.T1, gear.T2, gear.d1, gear.d2,
+                                        gear.hysteresis_torque, D]), dtype=float)
+    out = np.empty((4, n, 6))
+    torque = np.empty(6)
+    sigma = float(gear.hysteresis_sigma)
+    stepping.gear_torque(0, qo, vo, q, v, z, d_prev, P, sigma, torque)
+    aba, step = pin.aba, stepping.gear_step
+    for k in range(n):
+        step(k, aba(model, data, q, v, torque), h, qo, vo, q, v, z, d_prev, P, sigma, torque, out)
+    ql, vl, al, tau = out
+    return ql, vl, al, tau
+
+
 def _simulate_gear(true_kin: RobotKinematics, t: np.ndarray, qm: np.ndarray, vm: np.ndarray, K: np.ndarray,
-                   D: np.ndarray, gear: GearModel, n_sub: int, h: float) -> JointStates:
+                   D: np.ndarray, gear: GearModel, n_sub: int, h: float, loops: Any = None) -> JointStates:
     """The link dynamics through a harmonic drive: tau = spring(d) + T_h z + D d', with
     d = q_m + TE(q_m) - q_l (the gear's output angle minus the link's), z the Dahl state."""
     te, ted = gear.transmission_error(qm, vm)
     qo, vo = qm + te, vm + ted              # the gear's output side before the elasticity
-    model, data = true_kin.model, true_kin.data
-    n = len(t)
-    ql, vl, al, tau = (np.empty_like(qm) for _ in range(4))
     q = qo[0].copy()
     for _ in range(50):                     # static equilibrium: spring(q_o - q_l) = G(q_l), z = 0
         q_new = qo[0] - gear.deflection(true_kin.gravity_torque(q))
         if np.max(np.abs(q_new - q)) < 1e-15:
             break
         q = q_new
-    v = np.zeros(6)
-    z = np.zeros(6)
-    d_prev = qo[0] - q
-    aba = pin.aba
-    for k in range(n):
-        d = qo[k] - q
-        z = dahl_step(z, d - d_prev, gear.hysteresis_sigma)
-        d_prev = d
-        torque = gear.spring_torque(d) + gear.hysteresis_torque * z + D * (vo[k] - v)
-        a = aba(model, data, q, v, torque)
-        ql[k], vl[k], al[k], tau[k] = q, v, a, torque
-        v = v + h * a
-        q = q + h * v
+    loop = link_loop_gear if loops is None else loops.link_loop_gear
+    ql, vl, al, tau = loop(true_kin.model, true_kin.data, q, qo, vo, gear, D, h)
     return JointStates(t=t, q_motor=qm, qd_motor=vm, q_link=ql, qd_link=vl + 0.5 * h * al, qdd_link=al,
                        tau_joint=tau, substeps=n_sub, stiffness=K, damping=D)
 
@@ -195,6 +217,20 @@ class DenseKinematics:
     tool_rot: np.ndarray | None = None   # (N, 3, 3) tool orientation in base (held-out: SMR centring)
 
 
+def _batched_matvec(R: np.ndarray, x: np.ndarray, *, fortran: bool) -> np.ndarray:
+    """``R[k] @ x[k]`` for stacks of 3x3 matrices, each item laid out in memory as the per-sample
+    product had it (``fortran``: column-major, as Pinocchio hands out rotations; else row-major,
+    e.g. their transposes), so numpy takes the same BLAS kernel and the bits are the per-sample
+    loop's."""
+    if fortran:
+        R = np.swapaxes(np.ascontiguousarray(np.swapaxes(R, -1, -2)), -1, -2)
+    else:
+        R = np.ascontiguousarray(R)
+    if x.ndim == 1:
+        return np.matmul(R, x)
+    return np.matmul(R, x[..., None])[..., 0]
+
+
 def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
                      held_out: HeldOutConfig | None = None) -> DenseKinematics:
     """Frame positions, velocities and the IMU's specific force every 0.5 ms (Pinocchio, analytic).
@@ -202,67 +238,80 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     With ``held_out`` bearing tilt or link bending on, the TCP, SMR and optical sensors are
     displaced by the structure's small rotations under the moments the joints transmit
     (RNEA of the true model at each instant); the IMU's orientation change (1e-5 rad, a
-    1e-4 m/s^2 change of its gravity projection, below its noise) is not applied."""
+    1e-4 m/s^2 change of its gravity projection, below its noise) is not applied.
+
+    Cost: Pinocchio is called per sample (it has no batch API for these), so the loop reads
+    each frame once (a placement as one 4x4) and leaves the small products (R^T g, the joint
+    moments R f) to batched numpy afterwards, item layouts kept (``_batched_matvec``).
+
+    Known defect, kept for byte-identical outputs (docs/simulator.md "Performance"):
+    ``pinocchio.rnea`` does not update ``data.oMi``, so the structural model has always used
+    the joint placements, pivots, axes, optical-sensor positions and tool rotation of the
+    *last* dense sample (where the placement pass left them) with the joint forces of each
+    sample. Reproduced here exactly; correcting it changes held-out outputs."""
     step = int(states.substeps // (DENSE_RATE_HZ / CONTROL_RATE_HZ))
     q, v, a = states.q_link[::step], states.qd_link[::step], states.qdd_link[::step]
     model, data = true_kin.model, true_kin.data
     f_tool, f_smr, f_imu = (true_kin.frame_id(f) for f in ("tool", "smr", "imu"))
     f_os = [true_kin.frame_id(name) for name in true_kin.optical_names]
+    n_os = len(f_os)
     n = len(q)
-    tcp = np.empty((n, 3))
+    structural = held_out is not None and any(
+        x > 0 for x in (*held_out.tilt_stiffness_nm_rad, *held_out.link_bending_ei_nm2))
+    H_tool = np.empty((n, 4, 4))
     smr = np.empty((n, 3))
-    osv = np.empty((len(f_os), n, 3))
-    osa = np.empty((len(f_os), n, 3))
-    force = np.empty((n, 3))
+    H_os = np.empty((n_os, n, 4, 4))
+    osv = np.empty((n_os, n, 3))
+    R_imu = np.empty((n, 3, 3))
+    acc = np.empty((n, 3))
     rate = np.empty((n, 3))
     LOCAL, LWA = pin.ReferenceFrame.LOCAL, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
     fk, upd, vel, cacc = pin.forwardKinematics, pin.updateFramePlacement, pin.getFrameVelocity, \
         pin.getFrameClassicalAcceleration
+    os_items = list(enumerate(f_os))
     for k in range(n):
         fk(model, data, q[k], v[k], a[k])
-        tcp[k] = upd(model, data, f_tool).translation
+        H_tool[k] = upd(model, data, f_tool).homogeneous
         smr[k] = upd(model, data, f_smr).translation
-        for i, fid in enumerate(f_os):
-            osa[i, k] = upd(model, data, fid).rotation[:, 0]
+        for i, fid in os_items:
+            H_os[i, k] = upd(model, data, fid).homogeneous
             osv[i, k] = vel(model, data, fid, LWA).linear
-        R = upd(model, data, f_imu).rotation
-        force[k] = cacc(model, data, f_imu, LOCAL).linear - R.T @ GRAVITY
+        R_imu[k] = upd(model, data, f_imu).rotation
+        acc[k] = cacc(model, data, f_imu, LOCAL).linear
         rate[k] = vel(model, data, f_imu, LOCAL).angular
+    # R^T g per sample (R^T of a column-major R is row-major)
+    force = acc - _batched_matvec(np.swapaxes(R_imu, -1, -2), GRAVITY, fortran=False)
+    tcp = H_tool[:, :3, 3].copy()
+    osa = np.ascontiguousarray(H_os[:, :, :3, 0])
     if held_out is None:
         return DenseKinematics(t=states.t[::step], tcp=tcp, smr=smr, os_velocity=osv, os_axis=osa,
                                imu_force=force, imu_rate=rate)
     t = states.t[::step]
-    rot = np.empty((n, 3, 3))
-    structural = any(x > 0 for x in (*held_out.tilt_stiffness_nm_rad, *held_out.link_bending_ei_nm2))
-    n_os = len(f_os)
-    origins = np.empty((n, 7, 3))
-    axes = np.empty((n, 6, 3))
-    moments = np.empty((n, 6, 3))
-    os_pos = np.empty((n, n_os, 3))
-    flange = true_kin.frame_id("flange")
+    if not structural:
+        return DenseKinematics(t=t, tcp=tcp, smr=smr, os_velocity=osv, os_axis=osa, imu_force=force,
+                               imu_rate=rate, tool_rot=np.ascontiguousarray(H_tool[:, :3, :3]))
+    # the placements where the pass above left them (its last sample): see the docstring
+    H_last = np.empty((7, 4, 4))
+    for j, M in enumerate(data.oMi.tolist()[1:7]):
+        H_last[j] = M.homogeneous
+    H_last[6] = pin.updateFramePlacement(model, data, true_kin.frame_id("flange")).homogeneous
+    f_joint = np.empty((n, 6, 3))
     rnea = pin.rnea
     for k in range(n):
-        if not structural:
-            fk(model, data, q[k])
-            rot[k] = upd(model, data, f_tool).rotation
-            continue
-        rnea(model, data, q[k], v[k], a[k])   # also the placements; data.f: joint forces (local)
-        rot[k] = upd(model, data, f_tool).rotation
-        for j in range(6):
-            M = data.oMi[j + 1]
-            R = M.rotation
-            origins[k, j] = M.translation
-            axes[k, j] = R[:, 2]
-            moments[k, j] = R @ data.f[j + 1].angular
-        origins[k, 6] = upd(model, data, flange).translation
-        for i, fid in enumerate(f_os):
-            os_pos[k, i] = upd(model, data, fid).translation
-    if structural:
-        pts = np.concatenate([tcp[:, None], smr[:, None], os_pos], axis=1)
-        d = structural_displacement(origins, axes, moments, held_out, pts)
-        tcp = tcp + d[:, 0]
-        smr = smr + d[:, 1]
-        for i in range(n_os):
-            osv[i] += np.gradient(d[:, 2 + i], t, axis=0)
+        rnea(model, data, q[k], v[k], a[k])   # data.f: the joint forces (local frames); oMi untouched
+        Fk = f_joint[k]
+        for j, f in enumerate(data.f.tolist()[1:7]):
+            Fk[j] = f.angular
+    rot = np.ascontiguousarray(np.broadcast_to(H_tool[-1, :3, :3], (n, 3, 3)))
+    origins = np.ascontiguousarray(np.broadcast_to(H_last[:, :3, 3], (n, 7, 3)))
+    axes = np.ascontiguousarray(np.broadcast_to(H_last[:6, :3, 2], (n, 6, 3)))
+    moments = _batched_matvec(np.broadcast_to(H_last[:6, :3, :3], (n, 6, 3, 3)), f_joint, fortran=True)
+    os_pos = np.ascontiguousarray(np.broadcast_to(H_os[:, -1, :3, 3], (n, n_os, 3)))
+    pts = np.concatenate([tcp[:, None], smr[:, None], os_pos], axis=1)
+    d = structural_displacement(origins, axes, moments, held_out, pts)
+    tcp = tcp + d[:, 0]
+    smr = smr + d[:, 1]
+    for i in range(n_os):
+        osv[i] += np.gradient(d[:, 2 + i], t, axis=0)
     return DenseKinematics(t=t, tcp=tcp, smr=smr, os_velocity=osv, os_axis=osa,
                            imu_force=force, imu_rate=rate, tool_rot=rot)
