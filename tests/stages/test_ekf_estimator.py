@@ -122,7 +122,7 @@ def test_reference_backend_gives_the_same_estimate(synthetic, run_copy):
     ("sigma_optical_m_s=-1", ["sigma_optical_m_s", "positive"], 2),
     ("sigma_optical_m_s=7", ["sigma_optical_m_s", "m/s", "another unit"], 2),
     ("sigma_encoder_rad=[1e-5, 2e-5]", ["sigma_encoder_rad", "expected 6 numbers"], 2),
-    ("model=\"flexible\"", ["model", "'rigid', 'elastic'"], 2),
+    ("model=\"flexible\"", ["model", "unknown model 'flexible'; valid choices: elastic, rigid"], 2),
     ("optical_sign=2", ["optical_sign", "1 or -1"], 2),
     ("gate_probability=1.5", ["gate_probability"], 2),
 ])
