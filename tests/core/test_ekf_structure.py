@@ -15,6 +15,7 @@ import pytest
 from fusionctl.core.filters import ekf_fast
 from fusionctl.core.filters.ekf import EKFSettings, prepare, run_ekf, tcp_from_result
 from fusionctl.core.filters.ekf_compiled import (
+    _joseph,
     _update,
     build_process,
     chain_frames,
@@ -118,6 +119,47 @@ def test_expanded_joseph_update_equals_the_product_form(m, n, encoder):
     assert _update(x_new, P_new, H, h, z, R, 0.5 * want_nis, nis, *_workspaces(n), False, encoder) == 0
     assert np.array_equal(x_new, x) and np.array_equal(P_new, P)
     np.testing.assert_allclose(nis[0], want_nis, rtol=1e-10)
+
+
+@pytest.mark.parametrize("n", [18, 33])
+@pytest.mark.parametrize("m", [1, 2, 3, 4, 5, 6])
+def test_the_cholesky_joseph_form_equals_the_dense_joseph_for_any_gain(m, n):
+    """P - U^T U + E^T E (U = L^-1 HP, E = L^T K^T - U) against (I-KH) P (I-KH)^T + K R K^T.
+
+    For the optimal gain and for a perturbed one (where the E^T E term is what keeps it the
+    Joseph form: the short form P - K HP would be wrong by ~1e-2 relative there); symmetric
+    to the bit and positive definite; with ``always`` the same to rounding.
+    """
+    for trial in range(4):
+        P = _spd(n)
+        H = RNG.normal(size=(m, n)) * RNG.uniform(0.1, 10.0, n)
+        R = np.diag(RNG.uniform(1e-8, 1e-6, m)) * np.abs(H @ P @ H.T).max()
+        S = H @ P @ H.T + R
+        L = np.linalg.cholesky(S)
+        HP = H @ P
+        U = np.linalg.solve(L, HP)
+        K_opt = np.linalg.solve(S, HP).T
+        for perturbed in (False, True):
+            K = K_opt * (1.0 + 1e-2 * RNG.normal(size=K_opt.shape)) if perturbed else K_opt
+            G = np.eye(n) - K @ H
+            want = G @ P @ G.T + K @ R @ K.T
+            short = P - K @ HP
+            got = {}
+            for always in (False, True):
+                Pn = P.copy()
+                Uw, KTw, E = np.zeros((6, n)), np.zeros((6, n)), np.zeros((6, n))
+                Uw[:m], KTw[:m] = U, K.T
+                applied = _joseph(Pn, m, L, Uw, np.ascontiguousarray(KTw), E, always)
+                assert applied == (always or perturbed)
+                scale = np.sqrt(np.outer(np.diag(want), np.diag(want)))
+                assert np.abs(Pn - want).max() <= 1e-12 * np.abs(want).max()
+                assert (np.abs(Pn - want) / scale).max() < 1e-11
+                assert np.array_equal(Pn, Pn.T)
+                np.linalg.cholesky(Pn)   # positive definite
+                got[always] = Pn
+            np.testing.assert_allclose(got[False], got[True], rtol=0, atol=1e-14 * np.abs(want).max())
+            if perturbed:   # the gain's error is second order in Joseph, first order in the short form
+                assert np.abs(short - want).max() > 1e3 * np.abs(got[False] - want).max()
 
 
 @pytest.mark.parametrize("n", [18, 33])

@@ -645,30 +645,53 @@ def _solve_upper(L, m, B, n):
             B[r, j] *= d
 
 
-@_compiled(inline=True)
-def _joseph(P, m, HP, S, KT, DT):
-    """P <- (I - K H) P (I - K H)^T + K R K^T, expanded as P - K HP + (K S - HP^T) K^T.
+#: E = L^T K^T - U is left out of the Joseph update when |E[:, i]|^2 <= this x P[i, i] for
+#: every i: its term E^T E is then below 1e-20 sqrt(P_ii P_jj) in each entry (Cauchy-Schwarz),
+#: ~1e-4 of the rounding of P itself, for any gain; a suboptimal gain (E not ~0) applies it.
+JOSEPH_E_NEGLIGIBLE = 1e-20
 
-    An identity for any gain K, so (like the product form) it stays the covariance of the
-    gain actually used when K carries rounding; the lower triangle computed and mirrored.
-    DT (m, n): scratch.
+
+@_compiled(inline=True)
+def _joseph(P, m, L, U, KT, E, always):
+    """P <- (I - K H) P (I - K H)^T + K R K^T for any gain K (K^T in KT), in O(n^2 m).
+
+    With S = H P H^T + R = L L^T, U = L^-1 H P (U[:m], given) and W = L^T K^T, Joseph's form
+    P - K HP - (K HP)^T + K S K^T is P - W^T U - U^T W + W^T W = P - U^T U + E^T E with
+    E = W - U (an identity: K HP = W^T U, K S K^T = W^T W). For the optimal gain E is the
+    rounding in K^T = L^-T U, so E^T E is ~eps^2 of P; it is added whenever it can reach
+    1e-20 of the scale of P (``JOSEPH_E_NEGLIGIBLE``) or ``always``. The lower triangle is
+    computed and mirrored (symmetric by construction). E (m, n): scratch, overwritten.
     """
     n = P.shape[0]
-    for r in range(m):           # D^T = S K^T - HP (0 but for the rounding in K)
+    for r in range(m):           # E = L^T K^T - U
         for j in range(n):
-            DT[r, j] = -HP[r, j]
-        for r2 in range(m):
-            sv = S[r, r2]
+            E[r, j] = -U[r, j]
+        for k in range(r, m):
+            lv = L[k, r]
             for j in range(n):
-                DT[r, j] += sv * KT[r2, j]
+                E[r, j] += lv * KT[k, j]
+    apply_e = always
+    if not apply_e:
+        for i in range(n):
+            e2 = 0.0
+            for r in range(m):
+                e2 += E[r, i] * E[r, i]
+            if not (e2 <= JOSEPH_E_NEGLIGIBLE * P[i, i]):
+                apply_e = True
+                break
     for i in range(n):
         for r in range(m):
-            kv = KT[r, i]
-            dv = DT[r, i]
+            ui = U[r, i]
             for j in range(i + 1):
-                P[i, j] += dv * KT[r, j] - kv * HP[r, j]
+                P[i, j] -= ui * U[r, j]
+        if apply_e:
+            for r in range(m):
+                ei = E[r, i]
+                for j in range(i + 1):
+                    P[i, j] += ei * E[r, j]
         for j in range(i):
             P[j, i] = P[i, j]
+    return apply_e
 
 
 @_compiled
@@ -678,7 +701,7 @@ def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, 
     ``unit``: H is [I 0] (the encoders), the innovation by :func:`_innovation_unit`.
 
     HP = H P, S = HP H^T + R = L L^T over H's nonzero columns, NIS = |L^-1 y|^2, K^T =
-    L^-T L^-1 HP, x += K y, and the Joseph form of :func:`_joseph`. Returns 1 applied, 0
+    L^-T L^-1 HP, x += K y, and the Joseph form of :func:`_joseph` (from U = L^-1 HP and K). Returns 1 applied, 0
     rejected, -1 when S is not positive definite. Workspaces: hc (n,) int, HP, KT, DT (6, n),
     S, L (6, 6), y, u (6,).
     """
@@ -706,12 +729,15 @@ def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, 
         for j in range(n):
             KT[r, j] = HP[r, j]
     _solve_lower(L, m, KT, n)
+    for r in range(m):           # U = L^-1 HP (kept in DT), then K^T = L^-T U
+        for j in range(n):
+            DT[r, j] = KT[r, j]
     _solve_upper(L, m, KT, n)
     for r in range(m):
         yr = y[r]
         for j in range(n):
             x[j] += KT[r, j] * yr
-    _joseph(P, m, HP, S, KT, DT)
+    _joseph(P, m, L, DT, KT, HP, False)   # HP no longer needed: E's scratch
     return 1
 
 
@@ -1275,8 +1301,11 @@ def arithmetic_floor(ev_t, ev_kind, H_enc, H_opt, H_imu, R_enc, R_opt, R_imu, P0
                 for j in range(i):
                     P[j, i] = P[i, j]
         else:
-            _solve_upper(L, m, U, n)         # K^T = L^-T U
-            _joseph(P, m, HP, S, U, DT)
+            for r in range(m):               # K^T = L^-T U
+                for j in range(n):
+                    DT[r, j] = U[r, j]
+            _solve_upper(L, m, DT, n)
+            _joseph(P, m, L, U, DT, HP, False)
         for j in range(n):
             x_out[e, j] = x[j]
     tr = 0.0
