@@ -185,8 +185,8 @@ def _goals(best: dict, eps: dict, rounds: list[dict]) -> dict:
     """Issue #17's EKF goals, each beside the baseline of this run it is judged against.
 
     The floor is the bare algebra (``ekf_fast.floor_pass``) timed in the same rounds; the
-    fast back-end keeps the expanded Joseph update, whose floor (``floor_joseph``) is the one
-    it can reach without changing its results (see docs/ekf.md).
+    fast back-end keeps a Joseph update (exact for any gain: ``P - U^T U + E^T E``), whose
+    floor (``floor_joseph``) is the bare algebra with that update (see docs/ekf.md).
     """
     def met(ok: bool) -> str:
         return "met" if ok else "NOT met"

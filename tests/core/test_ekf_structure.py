@@ -21,6 +21,7 @@ from fusionctl.core.filters.ekf_compiled import (
     chain_frames,
     chain_jets,
     frame_kinematics,
+    frame_force,
     frame_outputs,
     frame_velocity,
     link_jacobian,
@@ -231,6 +232,13 @@ def test_geometric_velocity_jacobian_and_force_only_jets_equal_the_full_jets(kin
                       False, True)
         assert np.array_equal(out[2], full[2]) and np.array_equal(out[3], full[3])
         assert np.isnan(out[0]).all()   # not computed
+        # the analytic specific-force Jacobian (the filter's) against the forward-mode jets
+        f, df = np.full(3, np.nan), np.full((3, 18), np.nan)
+        frame_force(x[6:12], x[12:], Rw, pw, zw, Rf, pf, chain.gravity, f, df, np.empty((6, 4, 3)),
+                    np.empty((16, 3)))
+        scale = np.abs(full[3]).max(axis=0, keepdims=True) + 1e-300
+        np.testing.assert_allclose(f, full[2], rtol=1e-12, atol=1e-12 * np.abs(full[2]).max())
+        assert (np.abs(df - full[3]) / np.maximum(scale, np.abs(full[3]).max() * 1e-6)).max() < 1e-9
 
 
 def test_fast_rigid_filter_with_imu_bias_agrees_with_the_reference(kin):

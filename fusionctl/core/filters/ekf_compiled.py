@@ -334,6 +334,127 @@ def frame_velocity(qd, Rw, pw, zw, Rf, pf, v_loc, dv_loc, J, Vs, g):
             dv_loc[b, c] = 0.0
 
 
+@_compiled(inline=True)
+def _cross_into(a, b, out, k):
+    """out[k] = a x b (out (.., 3))."""
+    out[k, 0] = a[1] * b[2] - a[2] * b[1]
+    out[k, 1] = a[2] * b[0] - a[0] * b[2]
+    out[k, 2] = a[0] * b[1] - a[1] * b[0]
+
+
+@_compiled
+def frame_force(qd, qdd, Rw, pw, zw, Rf, pf, gravity, f_loc, df_loc, ch, g):
+    """Specific force f_loc = R_f^T (a_f - g) (m/s^2) of a frame on the last link and its
+    derivatives df_loc (3, 18) w.r.t. (q, qd, qdd), analytic, O(joints), from the joint
+    frames of :func:`chain_frames` (the forward-mode jets of :func:`chain_jets` and
+    :func:`frame_outputs` give the same to rounding; tests/core/test_ekf_structure.py).
+
+    Per joint k (axis z_k through p_k; omega_k, alpha_k of the link after it; v_k, a_k of
+    p_k; r_k = p_f - p_k; J_k = z_k x r_k): a_f = a_k + alpha_k x r_k + omega_k x (omega_k x
+    r_k) + 2 omega_k x v_rel + a_rel, where only r_k, v_rel, a_rel (the motion relative to link k)
+    turn with q_k, so
+    da/dq_k = alpha_k x J_k + omega_k x (omega_k x J_k) + 2 omega_k x (z_k x v_rel) + z_k x a_rel;
+    a_f = J qdd + Jdot qd gives da/dqdd_k = J_k and da/dqd_k = dJ_k/dt + dv_f/dq_k with
+    dJ_k/dt = (omega_k x z_k) x r_k + z_k x (v_f - v_k), dv_f/dq_k = omega_k x J_k + z_k x v_rel;
+    the frame turns with every joint: d(R_f^T u)/dq_k = R_f^T (du/dq_k + u x z_k).
+    ch (6, 4, 3), g (16, 3): scratch.
+    """
+    R5 = Rw[N_JOINTS - 1]
+    for a in range(3):
+        for b in range(4):
+            g[b, a] = 0.0
+    w, al, v, ac = g[0], g[1], g[2], g[3]
+    t = g[4]
+    for i in range(N_JOINTS):    # forward: the origin of joint i moves with the link before it
+        if i > 0:
+            for a in range(3):
+                t[a] = pw[i, a] - pw[i - 1, a]
+            _cross_into(w, t, g, 5)
+            _cross_into(al, t, g, 6)
+            _cross_into(w, g[5], g, 7)
+            for a in range(3):
+                v[a] += g[5, a]
+                ac[a] += g[6, a] + g[7, a]
+        _cross_into(w, zw[i], g, 5)
+        for a in range(3):
+            ch[i, 2, a] = v[a]
+            ch[i, 3, a] = ac[a]
+            al[a] += zw[i, a] * qdd[i] + g[5, a] * qd[i]
+            w[a] += zw[i, a] * qd[i]
+            ch[i, 0, a] = w[a]
+            ch[i, 1, a] = al[a]
+    pfw, vf, af = g[8], g[9], g[10]
+    for a in range(3):
+        t[a] = R5[a, 0] * pf[0] + R5[a, 1] * pf[1] + R5[a, 2] * pf[2]
+        pfw[a] = pw[N_JOINTS - 1, a] + t[a]
+    _cross_into(w, t, g, 5)      # omega x r
+    _cross_into(w, g[5], g, 6)
+    _cross_into(al, t, g, 7)
+    for a in range(3):
+        vf[a] = v[a] + g[5, a]
+        af[a] = (ac[a] + g[7, a]) + g[6, a]
+    u = g[11]
+    for a in range(3):
+        u[a] = af[a] - gravity[a]
+    Rfw = g[12:15]
+    for a in range(3):
+        for b in range(3):
+            Rfw[a, b] = R5[a, 0] * Rf[0, b] + R5[a, 1] * Rf[1, b] + R5[a, 2] * Rf[2, b]
+    for b in range(3):
+        f_loc[b] = Rfw[0, b] * u[0] + Rfw[1, b] * u[1] + Rfw[2, b] * u[2]
+    cq, cqd, cqdd = g[4], g[5], g[6]      # g[4..7] reused as the columns (t no longer needed)
+    for k in range(N_JOINTS):
+        wk, alk, vk, ak = ch[k, 0], ch[k, 1], ch[k, 2], ch[k, 3]
+        z0, z1, z2 = zw[k, 0], zw[k, 1], zw[k, 2]
+        r0, r1, r2 = pfw[0] - pw[k, 0], pfw[1] - pw[k, 1], pfw[2] - pw[k, 2]
+        J0, J1, J2 = z1 * r2 - z2 * r1, z2 * r0 - z0 * r2, z0 * r1 - z1 * r0
+        wr0 = wk[1] * r2 - wk[2] * r1        # omega x r
+        wr1 = wk[2] * r0 - wk[0] * r2
+        wr2 = wk[0] * r1 - wk[1] * r0
+        vr0 = vf[0] - vk[0] - wr0            # v_rel
+        vr1 = vf[1] - vk[1] - wr1
+        vr2 = vf[2] - vk[2] - wr2
+        ww0 = wk[1] * wr2 - wk[2] * wr1      # omega x (omega x r)
+        ww1 = wk[2] * wr0 - wk[0] * wr2
+        ww2 = wk[0] * wr1 - wk[1] * wr0
+        ar0 = alk[1] * r2 - alk[2] * r1      # alpha x r
+        ar1 = alk[2] * r0 - alk[0] * r2
+        ar2 = alk[0] * r1 - alk[1] * r0
+        wv0 = wk[1] * vr2 - wk[2] * vr1      # omega x v_rel
+        wv1 = wk[2] * vr0 - wk[0] * vr2
+        wv2 = wk[0] * vr1 - wk[1] * vr0
+        a0 = af[0] - ak[0] - ar0 - ww0 - 2.0 * wv0   # a_rel
+        a1 = af[1] - ak[1] - ar1 - ww1 - 2.0 * wv1
+        a2 = af[2] - ak[2] - ar2 - ww2 - 2.0 * wv2
+        zv0 = z1 * vr2 - z2 * vr1            # z x v_rel
+        zv1 = z2 * vr0 - z0 * vr2
+        zv2 = z0 * vr1 - z1 * vr0
+        wJ0 = wk[1] * J2 - wk[2] * J1        # omega x J
+        wJ1 = wk[2] * J0 - wk[0] * J2
+        wJ2 = wk[0] * J1 - wk[1] * J0
+        # dq: alpha x J + omega x (omega x J) + 2 omega x (z x v_rel) + z x a_rel + u x z
+        cq[0] = ((alk[1] * J2 - alk[2] * J1) + (wk[1] * wJ2 - wk[2] * wJ1)
+                 + 2.0 * (wk[1] * zv2 - wk[2] * zv1) + (z1 * a2 - z2 * a1) + (u[1] * z2 - u[2] * z1))
+        cq[1] = ((alk[2] * J0 - alk[0] * J2) + (wk[2] * wJ0 - wk[0] * wJ2)
+                 + 2.0 * (wk[2] * zv0 - wk[0] * zv2) + (z2 * a0 - z0 * a2) + (u[2] * z0 - u[0] * z2))
+        cq[2] = ((alk[0] * J1 - alk[1] * J0) + (wk[0] * wJ1 - wk[1] * wJ0)
+                 + 2.0 * (wk[0] * zv1 - wk[1] * zv0) + (z0 * a1 - z1 * a0) + (u[0] * z1 - u[1] * z0))
+        # dqd: (omega x z) x r + z x (v_f - v_k) + omega x J + z x v_rel
+        wz0 = wk[1] * z2 - wk[2] * z1
+        wz1 = wk[2] * z0 - wk[0] * z2
+        wz2 = wk[0] * z1 - wk[1] * z0
+        d0, d1, d2 = vf[0] - vk[0], vf[1] - vk[1], vf[2] - vk[2]
+        cqd[0] = (wz1 * r2 - wz2 * r1) + (z1 * d2 - z2 * d1) + wJ0 + zv0
+        cqd[1] = (wz2 * r0 - wz0 * r2) + (z2 * d0 - z0 * d2) + wJ1 + zv1
+        cqd[2] = (wz0 * r1 - wz1 * r0) + (z0 * d1 - z1 * d0) + wJ2 + zv2
+        cqdd[0], cqdd[1], cqdd[2] = J0, J1, J2
+        for b in range(3):
+            f0, f1, f2 = Rfw[0, b], Rfw[1, b], Rfw[2, b]
+            df_loc[b, k] = f0 * cq[0] + f1 * cq[1] + f2 * cq[2]
+            df_loc[b, 6 + k] = f0 * cqd[0] + f1 * cqd[1] + f2 * cqd[2]
+            df_loc[b, 12 + k] = f0 * cqdd[0] + f1 * cqdd[1] + f2 * cqdd[2]
+
+
 @_compiled
 def chain_jets(q, qd, qdd, Rj, pj, Rw, pw, zw, dz, dp, mot, dmot, tmp3, tmpj):
     """Joint frames and the motion of the last link, with derivatives w.r.t. (q, qd, qdd).
@@ -1055,6 +1176,8 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
     dmot = np.empty((4, 3, 18))
     tmp3 = np.empty((6, 3))
     tmpj = np.empty((6, 3, 18))
+    ch_imu = np.empty((N_JOINTS, 4, 3))
+    g_imu = np.empty((16, 3))
     J6 = np.empty((6, 3))
     V6 = np.empty((6, 3))
     g3 = np.empty((3, 3))
@@ -1106,9 +1229,8 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
                 Rm = R_opt
             else:
                 m = 3
-                chain_jets(xl[0:6], xl[6:12], xl[12:18], Rj, pj, Rw, pw, zw, dz, dp, mot, dmot, tmp3, tmpj)
-                frame_outputs(Rw, pw, zw, dp, mot, dmot, Rf_imu, pf_imu, gravity,
-                              vl, dvl, fl, dfl, tmp3, tmpj, False, True)
+                chain_frames(xl[0:6], Rj, pj, Rw, pw, zw)   # analytic specific-force Jacobian
+                frame_force(xl[6:12], xl[12:18], Rw, pw, zw, Rf_imu, pf_imu, gravity, fl, dfl, ch_imu, g_imu)
                 for r in range(3):
                     h_imu[r] = fl[r]
                     for c in range(18):
