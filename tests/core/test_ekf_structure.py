@@ -15,11 +15,13 @@ import pytest
 from fusionctl.core.filters import ekf_fast
 from fusionctl.core.filters.ekf import EKFSettings, prepare, run_ekf, tcp_from_result
 from fusionctl.core.filters.ekf_compiled import (
+    _joseph,
     _update,
     build_process,
     chain_frames,
     chain_jets,
     frame_kinematics,
+    frame_force,
     frame_outputs,
     frame_velocity,
     link_jacobian,
@@ -121,6 +123,47 @@ def test_expanded_joseph_update_equals_the_product_form(m, n, encoder):
 
 
 @pytest.mark.parametrize("n", [18, 33])
+@pytest.mark.parametrize("m", [1, 2, 3, 4, 5, 6])
+def test_the_cholesky_joseph_form_equals_the_dense_joseph_for_any_gain(m, n):
+    """P - U^T U + E^T E (U = L^-1 HP, E = L^T K^T - U) against (I-KH) P (I-KH)^T + K R K^T.
+
+    For the optimal gain and for a perturbed one (where the E^T E term is what keeps it the
+    Joseph form: the short form P - K HP would be wrong by ~1e-2 relative there); symmetric
+    to the bit and positive definite; with ``always`` the same to rounding.
+    """
+    for trial in range(4):
+        P = _spd(n)
+        H = RNG.normal(size=(m, n)) * RNG.uniform(0.1, 10.0, n)
+        R = np.diag(RNG.uniform(1e-8, 1e-6, m)) * np.abs(H @ P @ H.T).max()
+        S = H @ P @ H.T + R
+        L = np.linalg.cholesky(S)
+        HP = H @ P
+        U = np.linalg.solve(L, HP)
+        K_opt = np.linalg.solve(S, HP).T
+        for perturbed in (False, True):
+            K = K_opt * (1.0 + 1e-2 * RNG.normal(size=K_opt.shape)) if perturbed else K_opt
+            G = np.eye(n) - K @ H
+            want = G @ P @ G.T + K @ R @ K.T
+            short = P - K @ HP
+            got = {}
+            for always in (False, True):
+                Pn = P.copy()
+                Uw, KTw, E = np.zeros((6, n)), np.zeros((6, n)), np.zeros((6, n))
+                Uw[:m], KTw[:m] = U, K.T
+                applied = _joseph(Pn, m, L, Uw, np.ascontiguousarray(KTw), E, always)
+                assert applied == (always or perturbed)
+                scale = np.sqrt(np.outer(np.diag(want), np.diag(want)))
+                assert np.abs(Pn - want).max() <= 1e-12 * np.abs(want).max()
+                assert (np.abs(Pn - want) / scale).max() < 1e-11
+                assert np.array_equal(Pn, Pn.T)
+                np.linalg.cholesky(Pn)   # positive definite
+                got[always] = Pn
+            np.testing.assert_allclose(got[False], got[True], rtol=0, atol=1e-14 * np.abs(want).max())
+            if perturbed:   # the gain's error is second order in Joseph, first order in the short form
+                assert np.abs(short - want).max() > 1e3 * np.abs(got[False] - want).max()
+
+
+@pytest.mark.parametrize("n", [18, 33])
 def test_the_encoder_update_gives_the_bits_of_the_general_one(n):
     """H = [I 0] through the unit innovation (HP = 0 + P, S = R + P) and through the general code."""
     H = np.zeros((6, n))
@@ -189,6 +232,13 @@ def test_geometric_velocity_jacobian_and_force_only_jets_equal_the_full_jets(kin
                       False, True)
         assert np.array_equal(out[2], full[2]) and np.array_equal(out[3], full[3])
         assert np.isnan(out[0]).all()   # not computed
+        # the analytic specific-force Jacobian (the filter's) against the forward-mode jets
+        f, df = np.full(3, np.nan), np.full((3, 18), np.nan)
+        frame_force(x[6:12], x[12:], Rw, pw, zw, Rf, pf, chain.gravity, f, df, np.empty((6, 4, 3)),
+                    np.empty((16, 3)))
+        scale = np.abs(full[3]).max(axis=0, keepdims=True) + 1e-300
+        np.testing.assert_allclose(f, full[2], rtol=1e-12, atol=1e-12 * np.abs(full[2]).max())
+        assert (np.abs(df - full[3]) / np.maximum(scale, np.abs(full[3]).max() * 1e-6)).max() < 1e-9
 
 
 def test_fast_rigid_filter_with_imu_bias_agrees_with_the_reference(kin):
