@@ -15,21 +15,8 @@ against the reference loop kept there.
 from __future__ import annotations
 
 import numpy as np
-from numba import config as numba_config
-from numba import njit
 
-from fusionctl.core.filters.ekf_compiled import compiled_cache_dir
-
-
-def _compiled(fn):
-    """``numba.njit(cache=True)`` with the cache beside the EKF's (never in the installed package)."""
-    chosen = numba_config.CACHE_DIR
-    numba_config.CACHE_DIR = str(compiled_cache_dir())
-    try:
-        return njit(cache=True, error_model="numpy")(fn)
-    finally:
-        numba_config.CACHE_DIR = chosen
-
+from fusionctl.core.filters.ekf_compiled import compiled as _compiled
 
 @_compiled
 def _sign(x: float) -> float:
@@ -40,14 +27,12 @@ def _sign(x: float) -> float:
         return -1.0
     return 0.0
 
-
 @_compiled
 def linear_torque(k: int, drive: np.ndarray, K: np.ndarray, D: np.ndarray, q: np.ndarray, v: np.ndarray,
                   tau: np.ndarray) -> None:
     """tau = drive[k] - K q - D v (the linear spring-damper)."""
     for i in range(6):
         tau[i] = drive[k, i] - K[i] * q[i] - D[i] * v[i]
-
 
 @_compiled
 def linear_step(k: int, a: np.ndarray, h: float, drive: np.ndarray, K: np.ndarray, D: np.ndarray,
@@ -63,7 +48,6 @@ def linear_step(k: int, a: np.ndarray, h: float, drive: np.ndarray, K: np.ndarra
     if k + 1 < drive.shape[0]:
         for i in range(6):
             tau[i] = drive[k + 1, i] - K[i] * q[i] - D[i] * v[i]
-
 
 @_compiled
 def gear_torque(k: int, qo: np.ndarray, vo: np.ndarray, q: np.ndarray, v: np.ndarray, z: np.ndarray,
@@ -89,7 +73,6 @@ def gear_torque(k: int, qo: np.ndarray, vo: np.ndarray, q: np.ndarray, v: np.nda
         else:
             t = P[4, i] + P[2, i] * (x - P[6, i])
         tau[i] = _sign(d) * t + P[7, i] * zi + P[8, i] * (vo[k, i] - v[i])
-
 
 @_compiled
 def gear_step(k: int, a: np.ndarray, h: float, qo: np.ndarray, vo: np.ndarray, q: np.ndarray, v: np.ndarray,

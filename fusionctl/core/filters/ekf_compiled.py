@@ -60,6 +60,9 @@ def _compiled(fn: Callable | None = None, *, inline: bool = False) -> Callable:
         numba_config.CACHE_DIR = chosen
 
 
+compiled = _compiled   # the one decorator of fusionctl's compiled code (sim/stepping.py uses it too)
+
+
 # --- process ---------------------------------------------------------------------------------
 
 @_compiled
@@ -1170,12 +1173,6 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
     Rw = np.empty((6, 3, 3))
     pw = np.empty((6, 3))
     zw = np.empty((6, 3))
-    dz = np.empty((6, 3, 18))
-    dp = np.empty((6, 3, 18))
-    mot = np.empty((4, 3))
-    dmot = np.empty((4, 3, 18))
-    tmp3 = np.empty((6, 3))
-    tmpj = np.empty((6, 3, 18))
     ch_imu = np.empty((N_JOINTS, 4, 3))
     g_imu = np.empty((16, 3))
     J6 = np.empty((6, 3))
