@@ -244,11 +244,8 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     each frame once (a placement as one 4x4) and leaves the small products (R^T g, the joint
     moments R f) to batched numpy afterwards, item layouts kept (``_batched_matvec``).
 
-    Known defect, kept for byte-identical outputs (docs/simulator.md "Performance"):
-    ``pinocchio.rnea`` does not update ``data.oMi``, so the structural model has always used
-    the joint placements, pivots, axes, optical-sensor positions and tool rotation of the
-    *last* dense sample (where the placement pass left them) with the joint forces of each
-    sample. Reproduced here exactly; correcting it changes held-out outputs."""
+    The structural model takes each sample's joint placements from the placement pass
+    (``pinocchio.rnea`` leaves ``data.oMi`` as it was, so they are read there, not after it)."""
     step = int(states.substeps // (DENSE_RATE_HZ / CONTROL_RATE_HZ))
     q, v, a = states.q_link[::step], states.qd_link[::step], states.qdd_link[::step]
     model, data = true_kin.model, true_kin.data
@@ -269,8 +266,15 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     fk, upd, vel, cacc = pin.forwardKinematics, pin.updateFramePlacement, pin.getFrameVelocity, \
         pin.getFrameClassicalAcceleration
     os_items = list(enumerate(f_os))
+    f_flange = true_kin.frame_id("flange")
+    H_joint = np.empty((n, 7, 4, 4)) if structural else None   # joints 1-6 and the flange, per sample
     for k in range(n):
         fk(model, data, q[k], v[k], a[k])
+        if structural:
+            Hk = H_joint[k]
+            for j, M in enumerate(data.oMi.tolist()[1:7]):
+                Hk[j] = M.homogeneous
+            Hk[6] = upd(model, data, f_flange).homogeneous
         H_tool[k] = upd(model, data, f_tool).homogeneous
         smr[k] = upd(model, data, f_smr).translation
         for i, fid in os_items:
@@ -290,11 +294,6 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     if not structural:
         return DenseKinematics(t=t, tcp=tcp, smr=smr, os_velocity=osv, os_axis=osa, imu_force=force,
                                imu_rate=rate, tool_rot=np.ascontiguousarray(H_tool[:, :3, :3]))
-    # the placements where the pass above left them (its last sample): see the docstring
-    H_last = np.empty((7, 4, 4))
-    for j, M in enumerate(data.oMi.tolist()[1:7]):
-        H_last[j] = M.homogeneous
-    H_last[6] = pin.updateFramePlacement(model, data, true_kin.frame_id("flange")).homogeneous
     f_joint = np.empty((n, 6, 3))
     rnea = pin.rnea
     for k in range(n):
@@ -302,11 +301,11 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
         Fk = f_joint[k]
         for j, f in enumerate(data.f.tolist()[1:7]):
             Fk[j] = f.angular
-    rot = np.ascontiguousarray(np.broadcast_to(H_tool[-1, :3, :3], (n, 3, 3)))
-    origins = np.ascontiguousarray(np.broadcast_to(H_last[:, :3, 3], (n, 7, 3)))
-    axes = np.ascontiguousarray(np.broadcast_to(H_last[:6, :3, 2], (n, 6, 3)))
-    moments = _batched_matvec(np.broadcast_to(H_last[:6, :3, :3], (n, 6, 3, 3)), f_joint, fortran=True)
-    os_pos = np.ascontiguousarray(np.broadcast_to(H_os[:, -1, :3, 3], (n, n_os, 3)))
+    rot = np.ascontiguousarray(H_tool[:, :3, :3])
+    origins = np.ascontiguousarray(H_joint[:, :, :3, 3])
+    axes = np.ascontiguousarray(H_joint[:, :6, :3, 2])
+    moments = _batched_matvec(H_joint[:, :6, :3, :3], f_joint, fortran=True)
+    os_pos = np.ascontiguousarray(np.swapaxes(H_os[:, :, :3, 3], 0, 1))
     pts = np.concatenate([tcp[:, None], smr[:, None], os_pos], axis=1)
     d = structural_displacement(origins, axes, moments, held_out, pts)
     tcp = tcp + d[:, 0]

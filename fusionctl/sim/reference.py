@@ -121,7 +121,8 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
             fk(model, data, q[k])
             rot[k] = upd(model, data, f_tool).rotation
             continue
-        rnea(model, data, q[k], v[k], a[k])   # also the placements; data.f: joint forces (local)
+        fk(model, data, q[k])                 # the placements: rnea leaves data.oMi as it was
+        rnea(model, data, q[k], v[k], a[k])   # data.f: the joint forces (local frames)
         rot[k] = upd(model, data, f_tool).rotation
         for j in range(6):
             M = data.oMi[j + 1]

@@ -124,3 +124,32 @@ def test_bulk_writers_on_empty_recordings(tmp_path):
     writers.write_tracker(tmp_path / "t.csv", np.empty(0), np.empty((0, 3)), rate_hz=490.0)
     assert (tmp_path / "t.csv").read_bytes() == reference.write_tracker(None, np.empty(0), np.empty((0, 3)),
                                                                         rate_hz=490.0)
+
+
+def test_the_structure_bends_about_each_samples_own_joints(states):
+    """Bearing tilt and link bending at a sample are those of that sample's pose: recomputed
+    here for single samples from a fresh forward-kinematics pass and RNEA (the placement of
+    every joint, the moment it transmits), not from whatever pose the model data last held."""
+    import pinocchio as pin
+
+    spec, world, fast_states, _ = states
+    if world.held_out is None:
+        pytest.skip("matched physics has no structural model")
+    kin = world.true_kinematics()
+    dense = dynamics.dense_kinematics(kin, fast_states, spec.held_out)
+    plain = dynamics.dense_kinematics(world.true_kinematics(), fast_states, None)
+    step = int(fast_states.substeps // (dynamics.DENSE_RATE_HZ / dynamics.CONTROL_RATE_HZ))
+    model, data = kin.model, kin.data
+    for k in (10, len(dense.t) // 2, len(dense.t) - 1):
+        q, v, a = (x[::step][k] for x in (fast_states.q_link, fast_states.qd_link, fast_states.qdd_link))
+        pin.forwardKinematics(model, data, q)
+        placements = [data.oMi[j + 1] for j in range(6)]
+        flange = pin.updateFramePlacement(model, data, kin.frame_id("flange")).translation
+        tcp = pin.updateFramePlacement(model, data, kin.frame_id("tool")).translation.copy()
+        pin.rnea(model, data, q, v, a)
+        origins = np.array([[M.translation for M in placements] + [flange]])
+        axes = np.array([[M.rotation[:, 2] for M in placements]])
+        moments = np.array([[M.rotation @ data.f[j + 1].angular for j, M in enumerate(placements)]])
+        d = heldout.structural_displacement(origins, axes, moments, spec.held_out, tcp[None, None, :])
+        np.testing.assert_allclose(dense.tcp[k] - plain.tcp[k], d[0, 0], rtol=1e-9, atol=1e-15)
+    assert np.abs(dense.tcp - plain.tcp).max() > 1e-7     # the structure does bend the TCP
