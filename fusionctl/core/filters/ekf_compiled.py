@@ -633,24 +633,30 @@ def frame_position(q, Rj, pj, Rf, pf):
 
 # --- the fast back-end ------------------------------------------------------------------------
 
+@_compiled(inline=True)
+def _cholesky(A, m, L):
+    """The Cholesky factor of A[:m, :m] (symmetric) into L's lower triangle: A = L L^T.
+    Returns False when A[:m, :m] is not positive definite."""
+    for j in range(m):
+        acc = A[j, j]
+        for k in range(j):
+            acc -= L[j, k] * L[j, k]
+        if not (acc > 0.0):
+            return False
+        d = np.sqrt(acc)
+        L[j, j] = d
+        for i in range(j + 1, m):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+    return True
+
+
 @_compiled
 def _is_pd(A: np.ndarray, work: np.ndarray) -> bool:
     """True when the symmetric matrix A has a Cholesky factor (work: n x n scratch)."""
-    n = A.shape[0]
-    for j in range(n):
-        s = A[j, j]
-        for k in range(j):
-            s -= work[j, k] * work[j, k]
-        if not (s > 0.0):
-            return False
-        d = np.sqrt(s)
-        work[j, j] = d
-        for i in range(j + 1, n):
-            t = A[i, j]
-            for k in range(j):
-                t -= work[i, k] * work[j, k]
-            work[i, j] = t / d
-    return True
+    return _cholesky(A, A.shape[0], work)
 
 
 @_compiled(inline=True)
@@ -690,20 +696,7 @@ def _innovation(P, H, R, m, hc, nh, HP, S, L):
                 acc += HP[r, c] * H[r2, c]
             S[r, r2] = acc
             S[r2, r] = acc
-    for j in range(m):           # Cholesky S = L L^T
-        acc = S[j, j]
-        for k in range(j):
-            acc -= L[j, k] * L[j, k]
-        if not (acc > 0.0):
-            return False
-        d = np.sqrt(acc)
-        L[j, j] = d
-        for i in range(j + 1, m):
-            t = S[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / d
-    return True
+    return _cholesky(S, m, L)
 
 
 @_compiled(inline=True)
@@ -727,20 +720,7 @@ def _innovation_unit(P, R, m, HP, S, L):
             acc = R[r, r2] + HP[r, r2]
             S[r, r2] = acc
             S[r2, r] = acc
-    for j in range(m):           # Cholesky S = L L^T
-        acc = S[j, j]
-        for k in range(j):
-            acc -= L[j, k] * L[j, k]
-        if not (acc > 0.0):
-            return False
-        d = np.sqrt(acc)
-        L[j, j] = d
-        for i in range(j + 1, m):
-            t = S[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / d
-    return True
+    return _cholesky(S, m, L)
 
 
 @_compiled(inline=True)
