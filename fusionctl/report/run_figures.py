@@ -111,18 +111,23 @@ def xy_overlay(data: RunData) -> Figure:
     if not traces:
         meta.reason = "No path to draw: the run has no estimates, no tracker and no truth."
         return meta
-    fig, ax = pooled_figure(7.6, 5.6, margins=(0.8, 1.9, 0.2, 0.55))
-    ax = ax[0, 0]
-    for tr in traces:
-        x, y = _xy_mm(tr)
-        ax.plot(x, y, label=safe_label(tr.label), **_style(tr))
-    ext = _extent_mm(traces)
-    _start_arrow(ax, data, ext)
+    fig, ax = _plan_view(data, traces)
     meta.png = _plan_view_png(fig, ax)
     meta.caption = ("Tool centre point in the robot base frame. The tracker measures the reflector "
                     "(SMR); it is mapped to the TCP with registration.json and the tool orientation. "
                     "The red arrow shows the direction of motion.")
     return meta
+
+
+def _plan_view(data, traces):
+    """A pooled figure with ``traces`` drawn in the base xy-plane (mm) and the start arrow."""
+    fig, ax = pooled_figure(7.6, 5.6, margins=(0.8, 1.9, 0.2, 0.55))
+    ax = ax[0, 0]
+    for tr in traces:
+        x, y = _xy_mm(tr)
+        ax.plot(x, y, label=safe_label(tr.label), **_style(tr))
+    _start_arrow(ax, data, _extent_mm(traces))
+    return fig, ax
 
 
 def _plan_view_png(fig: MplFigure, ax) -> bytes:
@@ -252,12 +257,7 @@ def fk_rpd_tracker(data: RunData) -> Figure:
         meta.reason = ("Needs the tracker and at least one rpd or fk estimate (any label) "
                        f"(this run has: {', '.join(sorted(have | set(data.estimators))) or 'none of them'}).")
         return meta
-    fig, ax = pooled_figure(7.6, 5.6, margins=(0.8, 1.9, 0.2, 0.55))
-    ax = ax[0, 0]
-    for tr in traces:
-        x, y = _xy_mm(tr)
-        ax.plot(x, y, label=safe_label(tr.label), **_style(tr))
-    _start_arrow(ax, data, _extent_mm(traces))
+    fig, ax = _plan_view(data, traces)
     lines = []
     for tr in traces:
         if tr.kind != "estimate":
