@@ -94,15 +94,39 @@ def param(default: Any, *, unit: str = "", doc: str = "", gt: float | None = Non
 
 # --- what an estimator sees ---------------------------------------------------------------
 
+_VIEW_NAME = re.compile(r"^resampled_(?P<rate>[0-9][0-9.e+-]*)hz$")
+
+
+def view_name(rate_hz: float) -> str:
+    """``resampled_<rate>hz``, the rate in Hz as its shortest exact decimal up to 15 digits
+    (resampled_100hz, resampled_62.5hz)."""
+    return f"resampled_{float(rate_hz):.15g}hz"
+
+
+def view_rate(name: str) -> float | None:
+    """The rate (Hz) of the view ``name`` when ``name`` is a view's name as :func:`view_name`
+    spells it and the rate is a positive finite number; None otherwise."""
+    m = _VIEW_NAME.match(name)
+    if m is None:
+        return None
+    try:
+        rate = float(m.group("rate"))
+    except ValueError:
+        return None
+    return rate if np.isfinite(rate) and rate > 0 and view_name(rate) == name else None
+
+
 @dataclass(frozen=True)
 class AlignedRun:
     """One ingested run as an estimator sees it.
 
-    ``streams`` maps a stream name (``robot``, ``imu``, ``optical``, ``tracker``, and the
-    resampled views ``resampled_<rate>hz``) to the table of ``aligned/<name>.parquet``:
-    every sample, ``t_ns`` (int64 ns) on the reference (robot controller) clock, columns
-    as in docs/architecture.md. The stage loads tables lazily, on first access; tests
-    may pass a plain dict.
+    ``streams`` maps a stream name (``robot``, ``imu``, ``optical``, ``tracker``) to the
+    table of ``aligned/<name>.parquet``: every sample, ``t_ns`` (int64 ns) on the reference
+    (robot controller) clock, columns as in docs/architecture.md. The resampled views
+    ``resampled_<rate>hz`` (:meth:`view`) are made on request: the stage's loader resamples
+    the aligned streams at any rate asked for and caches the table in aligned/. The stage
+    loads tables lazily, on first access; tests may pass a plain dict (holding the views
+    they use).
     """
 
     name: str
@@ -112,7 +136,20 @@ class AlignedRun:
     timing: Mapping[str, Any] = field(default_factory=dict)
 
     def has(self, name: str) -> bool:
+        """The run has stream ``name``, or can make the view ``name`` (``resampled_<rate>hz``)."""
         return name in self.streams
+
+    def view(self, rate_hz: float) -> pl.DataFrame:
+        """The aligned streams resampled on a uniform grid of ``rate_hz`` Hz over the robot
+        stream's span (``aligned/resampled_<rate>hz.parquet``, schema ``resampled``: ``t_ns``,
+        ``<stream>.<column>`` null inside gaps, ``<stream>.gap``), made on first use and
+        cached. EstimatorError for a rate that is not a positive number of Hz or a run
+        that cannot make the view."""
+        if isinstance(rate_hz, bool) or not isinstance(rate_hz, (int, float)) or not np.isfinite(rate_hz) \
+                or rate_hz <= 0:
+            raise EstimatorError(f"a view's rate must be a positive number of Hz, got {rate_hz!r}",
+                                 file=Path(self.root) / "aligned")
+        return self.stream(view_name(rate_hz))
 
     def stream(self, name: str) -> pl.DataFrame:
         """The aligned table ``name``; EstimatorError naming the stream when the run lacks it."""

@@ -44,8 +44,9 @@ class RunsSpec:
 class IngestSpec:
     """Options of the ingest stage (`fusionctl ingest`)."""
 
-    rates: list[float] = field(default_factory=lambda: [100.0, 490.0, 500.0],
-                               metadata={"unit": "Hz", "doc": "resampled views written to aligned/"})
+    rates: list[float] = field(default_factory=list,
+                               metadata={"unit": "Hz", "doc": "resampled views written to aligned/ at ingest "
+                                                              "(default none: made on request)"})
     formats: dict = field(default_factory=dict,
                           metadata={"doc": "device = format overrides of the auto-detection"})
 
@@ -287,8 +288,8 @@ def parse_pipeline(doc: dict[str, Any], file: Path, *, text: str = "", check_sim
         _check_simulate(doc, file, text)
 
     ingest = _table(doc, "ingest", IngestSpec, file, text)
-    if not ingest.rates or any(r <= 0 for r in ingest.rates):
-        raise err("expected a non-empty list of positive rates in Hz", "ingest.rates", "ingest")
+    if any(r <= 0 for r in ingest.rates):     # an empty list: no view written (made on request)
+        raise err("expected a list of positive rates in Hz", "ingest.rates", "ingest")
     for dev, fmt in ingest.formats.items():
         if not isinstance(fmt, str):
             raise err(f"expected a format name, got {fmt!r}", f"ingest.formats.{dev}", "ingest")

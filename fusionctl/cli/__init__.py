@@ -17,7 +17,7 @@ from fusionctl import __version__
 from fusionctl.errors import FusionError, storage_error
 
 _COMMAND_MODULES = (   # pipeline order: `fusionctl --help` lists them so
-    "demo", "simulate", "ingest", "align", "run", "evaluate", "report", "view", "export", "compare",
+    "demo", "simulate", "ingest", "align", "views", "run", "evaluate", "report", "view", "export", "compare",
     "campaign", "calibrate", "noise", "plugins", "plugin", "schema", "bench", "cli_docs",
 )
 

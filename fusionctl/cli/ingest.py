@@ -13,7 +13,8 @@ import click
 from fusionctl.cli._common import jobs_option, map_runs, resolve_jobs, run_dirs_argument
 from fusionctl.cli._progress import run_notes, stage_line
 from fusionctl.errors import ConfigError, FusionError
-from fusionctl.stages.ingest import DEFAULT_RATES, IngestResult, ingest_run
+from fusionctl.stages.ingest import IngestResult, ingest_run
+from fusionctl.stages.views import check_rates
 
 # counts a reader reports that mean it changed or could not use something (never hidden)
 ODDITIES = {
@@ -68,8 +69,8 @@ def summary(result: IngestResult) -> list[str]:
                 continue
             lines.append(f"  timing   {name}: offset {entry['offset_s']:+.6f} s, drift {drift:+.2f} ppm ({how})")
     if result.aligned:
-        views = ", ".join(f"{r:g}" for r in result.views)
-        lines.append(f"  aligned  {', '.join(result.aligned)}; views at {views} Hz")
+        views = f"views at {', '.join(f'{r:g}' for r in result.views)} Hz" if result.views else "no views written"
+        lines.append(f"  aligned  {', '.join(result.aligned)}; {views}")
     elif "poses" not in result.streams:    # a pose table has nothing to align; otherwise --check
         lines.append("  checked: nothing written")
     return lines
@@ -139,9 +140,18 @@ def run_many(run_dirs, fn, as_json_out: bool, jobs: int | None = 1, stage: str =
     raise err
 
 
-rate_option = click.option("--rate", "rates", multiple=True, type=float, metavar="HZ",
-                           help="Also write aligned/resampled_<HZ>hz.parquet (repeatable; "
-                                f"{', '.join(f'{r:g}' for r in DEFAULT_RATES)} Hz are always written).")
+def checked_rates(ctx: click.Context, param: click.Parameter, rates: tuple[float, ...]) -> tuple[float, ...]:
+    """A click callback: ``rates`` as ``check_rates`` accepts them, the option named otherwise (exit 2)."""
+    try:
+        return check_rates(rates, key=f"--{param.name}")
+    except ConfigError as exc:
+        raise click.BadParameter(exc.message, ctx=ctx, param=param) from None
+
+
+view_option = click.option("--view", "--rate", "view", multiple=True, type=float, metavar="HZ",
+                           callback=checked_rates,
+                           help="Also write the view aligned/resampled_<HZ>hz.parquet (repeatable). By default no "
+                                "view is written: readers make one on request (AlignedRun.view, `fusionctl views`).")
 json_option = click.option("--json", "as_json_out", is_flag=True,
                            help="Print a JSON list, one object per run: {run, streams, reports, aligned, views, "
                                 "timing, warnings}.")
@@ -160,16 +170,16 @@ def _ingest(run, progress, *, formats, rates, check_only, accept):
 @run_dirs_argument
 @click.option("--format", "format_pairs", multiple=True, metavar="DEVICE=FORMAT",
               help="Read DEVICE's file as FORMAT instead of run.toml's or the detected one (repeatable).")
-@rate_option
+@view_option
 @accept_option
 @click.option("--check", "check_only", is_flag=True,
               help="Only read and check every raw file (no robot log needed) and print what was found; "
                    "write nothing.")
 @jobs_option
 @json_option
-def command(run_dirs, format_pairs, rates, accept, check_only, jobs, as_json_out) -> None:
-    """Read raw vendor logs into schema-checked Parquet (streams/), map them onto the robot
-    clock (aligned/, timing.json) and resample them (aligned/resampled_<rate>hz.parquet).
+def command(run_dirs, format_pairs, view, accept, check_only, jobs, as_json_out) -> None:
+    """Read raw vendor logs into schema-checked Parquet (streams/) and map them onto the robot
+    clock (aligned/, timing.json); with --view, also resample them (aligned/resampled_<HZ>hz.parquet).
 
     Several runs: a failing run is reported and the others still complete (exit 1 if any failed).
 
@@ -177,8 +187,8 @@ def command(run_dirs, format_pairs, rates, accept, check_only, jobs, as_json_out
     Example:
       fusionctl ingest runs/triangle_f150_r01
       fusionctl ingest runs/* -j 2 --format imu=xsens
+      fusionctl ingest runs/triangle_f150_r01 --view 100 --view 500
     """
     formats = parse_formats(format_pairs)
-    all_rates = tuple(DEFAULT_RATES) + tuple(rates)
-    run_many(run_dirs, functools.partial(_ingest, formats=formats, rates=all_rates, check_only=check_only,
+    run_many(run_dirs, functools.partial(_ingest, formats=formats, rates=view, check_only=check_only,
                                          accept=tuple(accept)), as_json_out, jobs)

@@ -31,6 +31,7 @@ from fusionctl.io.outputs import check_output
 from fusionctl.io.parquet import read_table, write_table
 from fusionctl.rundir import RunDir, RunInfo, read_run_toml
 from fusionctl.stages.ingest import robot_sample, tool_warnings
+from fusionctl.stages.views import cached_view, view_rate_of
 from fusionctl.runinputs import resolve_robot
 
 # Per estimator run: generous (the filterpy reference EKF takes ~18 min for one hour at 500 Hz,
@@ -45,7 +46,11 @@ _LABEL = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 class AlignedStreams(Mapping):
     """aligned/<name>.parquet tables, read on first access; remembers which this view read.
 
-    Views made with :meth:`view` share the cache (one read per run) but track their own reads.
+    A view ``resampled_<rate>hz`` of any rate a run can make (``stages.views.view_rate_of``)
+    is in it whether or not its file exists: the first access makes it and caches it in
+    aligned/ (``stages.views.cached_view``; stderr is told when the folder cannot be written).
+    Iteration lists the files there. Views made with :meth:`view` share the cache (one read
+    per run) but track their own reads.
     """
 
     def __init__(self, folder: Path, *, _shared: dict | None = None) -> None:
@@ -57,11 +62,20 @@ class AlignedStreams(Mapping):
     def view(self) -> AlignedStreams:
         return AlignedStreams(self.folder, _shared=self._cache)
 
+    def _view_rate(self, name: str) -> float | None:
+        """The rate of ``name`` when it is a view this run can make (it has a robot table)."""
+        return view_rate_of(name) if "robot" in self._files else None
+
     def __getitem__(self, name: str) -> pl.DataFrame:
-        if name not in self._files:
+        rate = self._view_rate(name)
+        if name not in self._files and rate is None:
             raise KeyError(name)
         if name not in self._cache:
-            self._cache[name] = read_table(self._files[name])
+            if rate is not None:
+                self._cache[name] = cached_view(self.folder, rate, warn=_warn_stderr)
+                self._files[name] = self.folder / f"{name}.parquet"
+            else:
+                self._cache[name] = read_table(self._files[name])
         self._read.add(name)
         return self._cache[name][0]
 
@@ -72,7 +86,7 @@ class AlignedStreams(Mapping):
         return len(self._files)
 
     def __contains__(self, name: object) -> bool:
-        return name in self._files
+        return name in self._files or (isinstance(name, str) and self._view_rate(name) is not None)
 
     def read(self) -> list[str]:
         """Names of the streams read through this view."""
@@ -83,7 +97,11 @@ class AlignedStreams(Mapping):
         return self._cache[name][1]
 
     def path(self, name: str) -> Path:
-        return self._files[name]
+        return self._files[name] if name in self._files else self.folder / f"{name}.parquet"
+
+
+def _warn_stderr(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr, flush=True)
 
 
 def load_aligned(run_dir: str | Path, info: RunInfo | None = None) -> AlignedRun:
@@ -303,7 +321,10 @@ def _write(aligned: AlignedRun, reg: Registry, name: str, label: str, cls: type,
     streams = aligned.streams
     if isinstance(streams, AlignedStreams):
         for s in streams.read():
-            sources[f"aligned/{s}.parquet"] = file_sha256(streams.path(s))
+            if streams.path(s).is_file():
+                sources[f"aligned/{s}.parquet"] = file_sha256(streams.path(s))
+            else:   # a view that could not be cached: the aligned tables it was made from
+                sources.update({f"aligned/{n}": sha for n, sha in streams.metadata(s)["aligned_sha256"].items()})
     cal_sha = cal_ref = None
     if ctx.calibration_file is not None:
         cal_sha = file_sha256(ctx.calibration_file)

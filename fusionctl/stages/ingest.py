@@ -3,7 +3,8 @@
 ``ingest_run`` reads run.toml's ``[devices]`` (or, without it, finds the raw files and tells
 their formats from their content), reads and checks every device, writes the streams, maps
 them onto the robot controller's clock (``fusionctl.stages.align``) and writes the aligned
-tables and the uniform-grid views (``fusionctl.stages.views``). Everything is written into
+tables, and the uniform-grid views (``fusionctl.stages.views``) of the rates asked for (none by
+default: readers make them on request, docs/ingest.md). Everything is written into
 temporary folders that replace ``streams/``, ``aligned/`` and ``timing.json`` only when all
 of it succeeded: a failure leaves the run directory as it was.
 
@@ -44,10 +45,8 @@ from fusionctl.rundir import DEFAULT_TOOL, DEVICE_NAMES, RunDir, RunInfo, read_r
 from fusionctl.runinputs import resolve_robot, toml_text
 from fusionctl.stages.align import align_streams, fk_tcp_mismatch, parse_manual
 from fusionctl.stages.poses import DEVICE as POSE_DEVICE, ingest_pose_table
-from fusionctl.stages.views import write_view
+from fusionctl.stages.views import check_rates, view_name, write_aligned_view
 
-DEFAULT_RATES = (100.0, 490.0, 500.0)
-MAX_VIEW_RATE_HZ = 10_000.0      # the fastest clock of any device (Xsens SampleTimeFine ticks)
 TCP_WARN_M = 0.005               # FK vs actual_TCP_pose: real controllers agree with nominal FK to 1-2 mm
 TCP_WARN_DEG = 2.0
 _ALIGN_ROBOT = re.compile(r"^(t_ns|actual_q_\d|actual_TCP_pose_\d)$")   # what the clock estimation uses
@@ -75,11 +74,6 @@ class IngestResult:
     views: dict[float, Path] = field(default_factory=dict)
     timing: dict[str, Any] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
-
-
-def view_name(rate_hz: float) -> str:
-    """``resampled_<rate>hz`` (e.g. resampled_100hz, resampled_62.5hz)."""
-    return f"resampled_{rate_hz:g}hz"
 
 
 # --- which files, which formats ---------------------------------------------------------------
@@ -199,10 +193,11 @@ def _discover(info: RunInfo, formats: dict[str, str], *, named: list[DevicePlan]
 # --- the stage ----------------------------------------------------------------------------------
 
 def ingest_run(run_dir: str | Path, *, formats: dict[str, str] | None = None,
-               rates: tuple[float, ...] | list[float] = DEFAULT_RATES,
+               rates: tuple[float, ...] | list[float] = (),
                progress: Progress | None = None, check_only: bool = False,
                accept_low_confidence: tuple[str, ...] = ()) -> IngestResult:
-    """Read every device of the run, write streams/, aligned/ and timing.json atomically.
+    """Read every device of the run, write streams/, aligned/ and timing.json atomically, and
+    the views aligned/resampled_<rate>hz.parquet of ``rates`` (Hz; none by default).
     ``progress`` gets an "ingest" note as each step starts. ``check_only``: read and check
     every file (a robot log is not needed) and write nothing; the result has the reports.
     ``accept_low_confidence``: streams whose clock offset is applied even below [timing]
@@ -215,7 +210,7 @@ def ingest_run(run_dir: str | Path, *, formats: dict[str, str] | None = None,
         done = ingest_pose_table(rd.root, formats=formats, progress=progress)
         return IngestResult(run_dir=rd.root, streams={POSE_DEVICE: done.stream}, reports={POSE_DEVICE: done.report},
                             warnings=done.warnings)
-    rates = _check_rates(rates)
+    rates = check_rates(rates)
     check_timing_table(info)
     accept = _check_accept(accept_low_confidence)
     notes: list[str] = []
@@ -271,18 +266,19 @@ def _check_files(rd: RunDir, plans: list[DevicePlan], notes: list[str], say: Cal
     return result
 
 
-def align_run(run_dir: str | Path, *, rates: tuple[float, ...] | list[float] = DEFAULT_RATES,
+def align_run(run_dir: str | Path, *, rates: tuple[float, ...] | list[float] = (),
               progress: Progress | None = None,
               accept_low_confidence: tuple[str, ...] = ()) -> IngestResult:
-    """Redo the clock alignment and views from an ingested run's streams/ (e.g. after a
-    manual [timing] offset was added to run.toml); writes aligned/ and timing.json."""
+    """Redo the clock alignment from an ingested run's streams/ (e.g. after a manual [timing]
+    offset was added to run.toml); writes aligned/ (the views of ``rates`` only: every view
+    made before is removed with the old aligned/) and timing.json."""
     rd = RunDir(run_dir)
     info = read_run_toml(rd.root)
     if "poses" in info.devices:
         raise ConfigError("a pose-table run has no clocks to align (each row is already a standstill average)",
                           file=rd.run_toml, key="devices.poses")
     check_outputs(rd, ALIGN_OUTPUTS)
-    rates = _check_rates(rates)
+    rates = check_rates(rates)
     check_timing_table(info)
     accept = _check_accept(accept_low_confidence)
     if not rd.streams.is_dir() or not rd.stream("robot").is_file():
@@ -365,19 +361,6 @@ def check_outputs(rd: RunDir, names: tuple[str, ...]) -> None:
     """The outputs ``names`` of the run are plain folders/files inside it (no symbolic link)."""
     for name in names:
         check_output(rd.root / name, rd.root, what=name)
-
-
-def _check_rates(rates) -> tuple[float, ...]:
-    out = []
-    for r in rates:
-        if isinstance(r, bool) or not isinstance(r, (int, float)) or not np.isfinite(r) or r <= 0:
-            raise ConfigError(f"a resampling rate must be a positive number of Hz, got {r!r}", key="rate")
-        if r > MAX_VIEW_RATE_HZ:
-            raise ConfigError(f"a resampling rate of {r:g} Hz is above {MAX_VIEW_RATE_HZ:g} Hz, faster than any "
-                              "device of a run records (a view is rows = duration x rate)", key="rate")
-        if float(r) not in out:
-            out.append(float(r))
-    return tuple(sorted(out))
 
 
 def check_timing_table(info: RunInfo) -> None:
@@ -466,8 +449,7 @@ def _align_and_write(rd: RunDir, info: RunInfo, kin, tables: dict[str, pl.DataFr
     release_free_memory()         # and what the clock fits freed (fusionctl.core.memory)
     result.timing = timing
     robot = aligned.pop("robot")  # the robot columns the alignment used; the rest stay on disk
-    small = aligned
-    for name, df in small.items():
+    for name, df in aligned.items():
         write_table(df, adir / f"{name}.parquet", schema=name, metadata={
             "source_sha256": sources[name], "timing": timing["streams"].get(name, {}),
             "config_hash": config_hash({"timing": info.timing})})
@@ -477,15 +459,12 @@ def _align_and_write(rd: RunDir, info: RunInfo, kin, tables: dict[str, pl.DataFr
         "config_hash": config_hash({"timing": info.timing})})
     result.aligned["robot"] = rd.aligned_stream("robot")
     del robot
+    aligned.clear()
     release_free_memory()
-    for rate in rates:
-        path = adir / f"{view_name(rate)}.parquet"
+    for rate in rates:        # from the files just written, as a view made on request (views.cached_view)
         say(f"resampling at {rate:g} Hz")
-        write_view(adir / "robot.parquet", small, rate, path, metadata={
-            "rate_hz": rate,
-            "source_sha256": {k: v for n in sorted([*small, "robot"]) for k, v in sources[n].items()},
-            "config_hash": config_hash({"rate_hz": rate, "timing": info.timing})})
-        result.views[rate] = rd.aligned / path.name
+        write_aligned_view(adir, rate)
+        result.views[rate] = rd.aligned / f"{view_name(rate)}.parquet"
     tfile.write_text(json.dumps(timing, indent=2, sort_keys=True, allow_nan=False) + "\n")
 
 

@@ -3,15 +3,24 @@
 ``resample_views(aligned, rate_hz)`` turns the aligned tables into arrays, resamples every
 column with the method fit for what it holds (fusionctl.core.resample documents the methods
 and the gap rule) and builds the view table; ``resample_methods`` lists the methods.
-``write_view`` writes one view file a few columns at a time (memory), as ingest and align do.
+``write_view`` writes one view file a few columns at a time (memory).
+
+Views are made on request (docs/ingest.md "Resampled views"): ``write_aligned_view`` makes
+one from a run's aligned/ folder (what ``ingest --view``, ``align --view`` and ``fusionctl
+views`` call), ``cached_view`` returns one, made and cached on first use. A view records the
+SHA-256 of the aligned tables it was made from (``aligned_sha256``); one whose record does
+not match the tables now in aligned/ is stale and is made again, never served.
 """
 
 from __future__ import annotations
 
+import errno
 import re
 import shutil
-from collections.abc import Mapping
+import tempfile
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import polars as pl
@@ -22,12 +31,20 @@ from fusionctl.core.resample import (
     GAP_FACTOR, METHODS, ROTVEC_COLUMN, antialias_taps, column_method, coverage, interp_antialias, interp_cubic,
     median_period, rotvec_slerp, segment_bounds, uniform_grid_ns,
 )
+from fusionctl.config import config_hash
 from fusionctl.core.memory import release_free_memory
-from fusionctl.io.parquet import write_batches
+from fusionctl.errors import ConfigError, DataError
+from fusionctl.io.digest import file_sha256
+from fusionctl.io.parquet import read_metadata, read_table, write_batches
+from fusionctl.plugin import view_name, view_rate
+from fusionctl.rundir import DEVICE_NAMES
 
 TIME_COLUMNS = ("t_ns", "t_device_ns")
 VIEW_GROUP_COLUMNS = 6           # columns resampled per call: one vector field (memory ~ rows x this)
 VIEW_ROW_GROUP = 1 << 16         # rows per row group when the resampled pieces are joined
+MAX_VIEW_RATE_HZ = 10_000.0      # the fastest clock of any device (Xsens SampleTimeFine ticks)
+# a cache that cannot be written (the run folder is read-only): the view is still returned
+_CANNOT_CACHE = (errno.EACCES, errno.EPERM, errno.EROFS)
 
 
 def table_column_method(name: str, dtype: pl.DataType) -> str:
@@ -226,8 +243,7 @@ def write_view(robot_path: Path, others: dict[str, pl.DataFrame], rate: float, d
     methods: dict[str, str] = {}
     parts: list[Path] = []
     columns: list[str] = ["t_ns"]
-    tmp = dest.parent / f".tmp-{dest.stem}.parts"
-    tmp.mkdir()
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{dest.stem}.parts.", dir=dest.parent))   # unique: views made at once
     try:
         for stream in order:
             lf = sources[stream]
@@ -266,3 +282,92 @@ def write_view(robot_path: Path, others: dict[str, pl.DataFrame], rate: float, d
                       metadata={**metadata, "methods": dict(sorted(methods.items()))})
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+# --- views made on request ----------------------------------------------------------------------
+
+def check_rates(rates: Iterable[Any], *, key: str = "rate") -> tuple[float, ...]:
+    """Resampling rates in Hz, each a positive number up to MAX_VIEW_RATE_HZ: sorted, without
+    repeats. ConfigError (exit 2) naming ``key`` otherwise."""
+    out: list[float] = []
+    for r in rates:
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not np.isfinite(r) or r <= 0:
+            raise ConfigError(f"a resampling rate must be a positive number of Hz, got {r!r}", key=key)
+        if r > MAX_VIEW_RATE_HZ:
+            raise ConfigError(f"a resampling rate of {r:g} Hz is above {MAX_VIEW_RATE_HZ:g} Hz, faster than any "
+                              "device of a run records (a view is rows = duration x rate)", key=key)
+        if float(r) not in out:
+            out.append(float(r))
+    return tuple(sorted(out))
+
+
+def view_rate_of(name: str) -> float | None:
+    """The rate of the view ``name`` (``resampled_<rate>hz``) when a run can make it (a rate
+    ``check_rates`` accepts, spelled as ``view_name`` spells it); None otherwise."""
+    rate = view_rate(name)
+    return rate if rate is not None and 0 < rate <= MAX_VIEW_RATE_HZ else None
+
+
+def aligned_files(folder: Path) -> dict[str, Path]:
+    """The aligned stream tables of an aligned/ folder (device name -> file), views left out."""
+    return {n: folder / f"{n}.parquet" for n in DEVICE_NAMES if (folder / f"{n}.parquet").is_file()}
+
+
+def aligned_sha256(folder: Path) -> dict[str, str]:
+    """SHA-256 of each aligned stream table of ``folder`` (``<name>.parquet`` -> hex): what a view
+    made from them records, and what tells a stale view."""
+    return {p.name: file_sha256(p) for p in aligned_files(folder).values()}
+
+
+def write_aligned_view(folder: Path, rate: float, dest: Path | None = None, *,
+                       digest: Mapping[str, str] | None = None) -> Path:
+    """Resample the aligned streams of ``folder`` at ``rate`` Hz into ``dest`` (default
+    ``folder/resampled_<rate>hz.parquet``), atomically. The metadata holds the rate, the raw
+    files' SHA-256 (``source_sha256``, from the aligned tables) and ``aligned_sha256``
+    (``digest``, computed when not given). DataError naming the file when there is no robot table."""
+    rate = check_rates([rate])[0]
+    files = aligned_files(folder)
+    if "robot" not in files:
+        raise DataError("no aligned robot table: run `fusionctl ingest` (or `fusionctl align`) first",
+                        file=folder / "robot.parquet")
+    digest = dict(digest) if digest is not None else aligned_sha256(folder)
+    sources: dict[str, str] = {}
+    for name in sorted(files):
+        sources.update(read_metadata(files[name]).get("source_sha256") or {})
+    others = {n: read_table(p)[0] for n, p in files.items() if n != "robot"}
+    dest = dest if dest is not None else folder / f"{view_name(rate)}.parquet"
+    write_view(files["robot"], others, rate, dest, metadata={
+        "rate_hz": rate, "source_sha256": sources, "aligned_sha256": digest,
+        "config_hash": config_hash({"rate_hz": rate, "aligned_sha256": digest})})
+    return dest
+
+
+def cached_view(folder: Path, rate: float, *,
+                warn: Callable[[str], None] | None) -> tuple[pl.DataFrame, dict[str, Any]]:
+    """The view of ``folder``'s aligned streams at ``rate`` Hz and its metadata: read from
+    ``folder/resampled_<rate>hz.parquet`` when that was made from the tables now in ``folder``,
+    else made and written there (``write_aligned_view``). A folder that cannot be written gets
+    the view all the same, made in a temporary folder, and ``warn`` is told it was not cached
+    (``warn=None``: the OSError is raised instead)."""
+    rate = check_rates([rate])[0]
+    dest = folder / f"{view_name(rate)}.parquet"
+    digest = aligned_sha256(folder)
+    if dest.is_file():
+        try:
+            meta = read_metadata(dest)
+        except (OSError, ValueError):   # not a readable Parquet file (e.g. cut short): made again
+            meta = {}
+        if meta.get("aligned_sha256") == digest and meta.get("rate_hz") == rate:
+            return read_table(dest)
+    try:
+        write_aligned_view(folder, rate, dest, digest=digest)
+        view = read_table(dest)
+    except OSError as exc:
+        if warn is None or exc.errno not in _CANNOT_CACHE:
+            raise
+        warn(f"could not cache {dest} ({exc.strerror}); the view was made for this run only")
+        with tempfile.TemporaryDirectory(prefix="fusionctl-view-") as tmp:
+            view = read_table(write_aligned_view(folder, rate, Path(tmp) / dest.name, digest=digest))
+    if aligned_sha256(folder) != digest:
+        raise DataError("aligned/ was rewritten (ingest or align) while the view was made; run again", file=dest)
+    return view

@@ -49,7 +49,7 @@ def ingest(*args: str):
 
 def test_real_fixtures(tmp_path):
     run = make_run(tmp_path / "r", {"robot": RTDE, "imu": MT46})
-    res = ingest(str(run))
+    res = ingest(str(run), "--view", "100", "--view", "490", "--view", "500")
     assert res.exit_code == 0, res.output
     robot, meta = read_table(run / "streams" / "robot.parquet", schema="robot")
     assert robot.shape == (100, 118) and robot["t_ns"][0] == 71_832_000_000 and robot["t_ns"][-1] == 72_624_000_000
@@ -100,7 +100,7 @@ def test_orientation_only_xsens_export_ingests_and_says_why_it_is_not_aligned(tm
     is aligned from its rotation; this robot log stands still, so timing.json says that, and
     the stream itself is read completely."""
     run = make_run(tmp_path / "r", {"robot": RTDE, "imu": MT40})
-    res = ingest(str(run))
+    res = ingest(str(run), "--view", "100")
     assert res.exit_code == 0, res.output
     imu, meta = read_table(run / "streams" / "imu.parquet", schema="imu")
     assert imu.height == 1459 and meta["ingest"]["rate_hz"] == 40.0
@@ -160,7 +160,7 @@ def _turning_run(root: Path, *, offset_s: float) -> Path:
 
 def test_quaternion_only_imu_is_aligned_from_its_rotation(tmp_path):
     run = _turning_run(tmp_path / "turning", offset_s=-0.75)
-    res = ingest(str(run))
+    res = ingest(str(run), "--view", "100")
     assert res.exit_code == 0, res.output
     entry = json.loads((run / "timing.json").read_text())["streams"]["imu"]
     assert entry["method"].startswith("xcorr imu angular speed from orientation (quat_*) + least-squares")
@@ -210,16 +210,25 @@ def test_several_runs_one_failing(tmp_path):
     assert out[0]["reports"]["robot"]["rows"] == 100
 
 
-def test_rate_option(tmp_path):
+def test_view_option(tmp_path):
+    """No view by default; --view (or its old name --rate) writes exactly the rates asked for."""
     run = make_run(tmp_path / "r", {"robot": RTDE})
-    res = ingest(str(run), "--rate", "250", "--rate", "62.5")
+    res = ingest(str(run))
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in (run / "aligned").iterdir()) == ["robot.parquet"]
+    assert "no views written" in res.output
+    res = ingest(str(run), "--view", "250", "--rate", "62.5")
     assert res.exit_code == 0, res.output
     names = sorted(p.name for p in (run / "aligned").glob("resampled_*"))
-    assert names == ["resampled_100hz.parquet", "resampled_250hz.parquet", "resampled_490hz.parquet",
-                     "resampled_500hz.parquet", "resampled_62.5hz.parquet"]
+    assert names == ["resampled_250hz.parquet", "resampled_62.5hz.parquet"]
+    assert "views at 62.5, 250 Hz" in res.output
     v = pl.read_parquet(run / "aligned" / "resampled_62.5hz.parquet")
     assert v["t_ns"][1] - v["t_ns"][0] == 16_000_000
-    assert ingest(str(run), "--rate", "-5").exit_code == 2
+    res = ingest(str(run), "--view", "-5")
+    assert res.exit_code == 2 and "'--view'" in res.stderr and "positive number of Hz" in res.stderr
+    res = ingest(str(run), "--view", "20000")
+    assert res.exit_code == 2 and "above 10000 Hz" in res.stderr
+    assert names == sorted(p.name for p in (run / "aligned").glob("resampled_*"))    # nothing half-written
 
 
 def test_raw_folder_without_devices_table(tmp_path):
@@ -281,7 +290,7 @@ def test_align_with_a_manual_offset(tmp_path):
     stage.ingest_run(run)
     streams_before = (run / "streams" / "imu.parquet").read_bytes()
     (run / "run.toml").write_text((run / "run.toml").read_text() + "[timing]\nimu_offset_s = 0.25\n")
-    res = CliRunner().invoke(cli, ["align", str(run)])
+    res = CliRunner().invoke(cli, ["align", str(run), "--view", "100"])
     assert res.exit_code == 0, res.output
     timing = json.loads((run / "timing.json").read_text())["streams"]["imu"]
     assert timing["offset_s"] == 0.25 and timing["manual"] is True

@@ -24,7 +24,7 @@ def sim_run(tmp_path_factory):
                                    "--out", str(out)])
     assert res.exit_code == 0, res.output
     run = next(p for p in out.iterdir() if (p / "run.toml").is_file())
-    res = CliRunner().invoke(cli, ["ingest", str(run)])
+    res = CliRunner().invoke(cli, ["ingest", str(run), "--view", "100", "--view", "490", "--view", "500"])
     assert res.exit_code == 0, res.output
     truth = pl.read_parquet(RunDir(run).truth)
     clocks = read_metadata(RunDir(run).truth)["truth"]["clocks"]

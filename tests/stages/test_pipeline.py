@@ -79,7 +79,7 @@ def test_relative_runs_and_defaults(tmp_path):
     assert pipe.runs.glob == "runs/*" and pipe.simulate is None
     e = pipe.estimators[0]
     assert (e.name, e.label, e.config, e.calibration) == ("rpd", "rpd", {}, None)
-    assert pipe.ingest.rates == [100.0, 490.0, 500.0]
+    assert pipe.ingest.rates == []      # no view written at ingest: made on request
     assert (pipe.registration.mode, pipe.registration.source) == ("calibration-run", "rpd")
     assert pipe.report.runs and pipe.report.campaign
 
