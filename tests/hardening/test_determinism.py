@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
-from tests.support.golden import CALIBRATION_RUN, ESTIMATORS, PIPELINE, RUNS, SCORED_RUN
+from tests.support.golden import CALIBRATION_RUN, ESTIMATORS, PIPELINE, RUNS, SCORED_RUN, VIEW_OPTIONS
 from tests.support.processes import CLI, child_env
 
 from fusionctl.campaign import run_campaign
@@ -86,7 +86,7 @@ def reference(golden_campaign) -> dict[str, bytes]:
 def _chain(root: Path, env: dict[str, str]) -> subprocess.Popen:
     """ingest, run and evaluate the copy ``root`` in three `fusionctl` processes, one after the other."""
     run = root / SCORED_RUN
-    steps = [["ingest", str(root / CALIBRATION_RUN), str(run)],
+    steps = [["ingest", str(root / CALIBRATION_RUN), str(run), *VIEW_OPTIONS],
              ["run", str(run), *(a for e in ESTIMATORS for a in ("-e", e))],
              ["evaluate", str(run)]]
     script = "; ".join(f"subprocess.run({CLI + s!r}, check=True)" for s in steps)
@@ -202,6 +202,8 @@ def campaigns(golden_campaign, tmp_path_factory) -> dict[int, Path]:
             robot = "ur5e"
             [runs]
             folders = {list(RUNS)!r}
+            [ingest]
+            rates = [100.0, 490.0, 500.0]
             [registration]
             mode = "calibration-run"
             [report]

@@ -118,6 +118,11 @@ def invoke(*args: Any):
     return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
 
 
+# The views the golden runs are ingested with (ingest writes none by default): what the goldens
+# of aligned/ and the determinism tests check about resampling.
+VIEW_OPTIONS = ("--view", "100", "--view", "490", "--view", "500")
+
+
 def build_campaign(root: Path) -> dict[str, Any]:
     """Simulate the golden pipeline into ``root`` and process it stage by stage with the CLI.
 
@@ -134,7 +139,7 @@ def build_campaign(root: Path) -> dict[str, Any]:
                                f"{res.exit_code}: {res.stderr.strip()}")
 
     step("simulate", "simulate", PIPELINE, "--out", root, "--jobs", "2")
-    step("ingest", "ingest", *(root / r for r in RUNS))
+    step("ingest", "ingest", *(root / r for r in RUNS), *VIEW_OPTIONS)
     step("calibrate", "calibrate", root / CALIBRATION_RUN, "--out", root / CALIBRATION_FILE)
     step("run", "run", scored, *(a for e in ESTIMATORS for a in ("-e", e)))
     step("evaluate", "evaluate", scored)
