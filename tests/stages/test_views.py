@@ -162,3 +162,11 @@ def test_views_command(run, tmp_path, made):
     res = CliRunner().invoke(cli, ["views", str(bare), "--rate", "100"])
     assert res.exit_code == 1 and str(bare / "aligned" / "robot.parquet") in res.stderr
     assert not (bare / "aligned").exists()     # nothing half-written
+
+
+def test_a_view_in_requires_is_made_by_the_input_check(run, made):
+    from fusionctl.stages.estimate import check_inputs
+
+    aligned = load_aligned(run)
+    check_inputs(aligned, "needs-a-view", ("robot", "resampled_100hz"))
+    assert made == ["resampled_100hz.parquet"] and _views(run) == ["resampled_100hz.parquet"]
