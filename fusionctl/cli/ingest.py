@@ -141,15 +141,11 @@ def run_many(run_dirs, fn, as_json_out: bool, jobs: int | None = 1, stage: str =
 
 
 def checked_rates(ctx: click.Context, param: click.Parameter, rates: tuple[float, ...]) -> tuple[float, ...]:
-    """A click callback: ``rates`` as ``check_rates`` accepts them, the option named otherwise (exit 2)."""
-    try:
-        return check_rates(rates, key=f"--{param.name}")
-    except ConfigError as exc:
-        raise click.BadParameter(exc.message, ctx=ctx, param=param) from None
+    """A click callback: ``rates`` as ``check_rates`` accepts them; ConfigError (exit 2) naming the option."""
+    return check_rates(rates, key=param.opts[0])
 
 
 view_option = click.option("--view", "--rate", "view", multiple=True, type=float, metavar="HZ",
-                           callback=checked_rates,
                            help="Also write the view aligned/resampled_<HZ>hz.parquet (repeatable). By default no "
                                 "view is written: readers make one on request (AlignedRun.view, `fusionctl views`).")
 json_option = click.option("--json", "as_json_out", is_flag=True,

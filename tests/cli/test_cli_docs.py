@@ -11,10 +11,10 @@ from fusionctl.cli import cli
 from fusionctl.cli._common import jobs_option
 
 DOCS = Path(__file__).parents[2] / "docs" / "cli.md"
-PIPELINE_ORDER = ["demo", "simulate", "ingest", "align", "run", "evaluate", "report", "view", "export", "compare",
+PIPELINE_ORDER = ["demo", "simulate", "ingest", "align", "views", "run", "evaluate", "report", "view", "export", "compare",
                   "campaign", "calibrate", "noise", "plugins", "plugin", "schema", "bench"]
-TAKE_SEVERAL_RUNS = ("ingest", "align", "run", "evaluate", "report", "simulate", "campaign", "demo")
-COMPUTE = ("demo", "simulate", "ingest", "align", "run", "evaluate", "report", "view", "export", "compare",
+TAKE_SEVERAL_RUNS = ("ingest", "align", "views", "run", "evaluate", "report", "simulate", "campaign", "demo")
+COMPUTE = ("demo", "simulate", "ingest", "align", "views", "run", "evaluate", "report", "view", "export", "compare",
            "campaign", "calibrate", "noise", "plugins", "schema", "bench")
 
 

@@ -225,7 +225,7 @@ def test_view_option(tmp_path):
     v = pl.read_parquet(run / "aligned" / "resampled_62.5hz.parquet")
     assert v["t_ns"][1] - v["t_ns"][0] == 16_000_000
     res = ingest(str(run), "--view", "-5")
-    assert res.exit_code == 2 and "'--view'" in res.stderr and "positive number of Hz" in res.stderr
+    assert res.exit_code == 2 and "key 'rate'" in res.stderr and "positive number of Hz" in res.stderr
     res = ingest(str(run), "--view", "20000")
     assert res.exit_code == 2 and "above 10000 Hz" in res.stderr
     assert names == sorted(p.name for p in (run / "aligned").glob("resampled_*"))    # nothing half-written
