@@ -98,9 +98,10 @@ _VIEW_NAME = re.compile(r"^resampled_(?P<rate>[0-9][0-9.e+-]*)hz$")
 
 
 def view_name(rate_hz: float) -> str:
-    """``resampled_<rate>hz``, the rate in Hz as its shortest exact decimal up to 15 digits
-    (resampled_100hz, resampled_62.5hz)."""
-    return f"resampled_{float(rate_hz):.15g}hz"
+    """``resampled_<rate>hz``, the rate in Hz as the shortest decimal that reads back as the same
+    float, without a trailing ``.0`` (resampled_100hz, resampled_62.5hz)."""
+    text = repr(float(rate_hz))
+    return f"resampled_{text[:-2] if text.endswith('.0') else text}hz"
 
 
 def view_rate(name: str) -> float | None:

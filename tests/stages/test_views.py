@@ -170,3 +170,14 @@ def test_a_view_in_requires_is_made_by_the_input_check(run, made):
     aligned = load_aligned(run)
     check_inputs(aligned, "needs-a-view", ("robot", "resampled_100hz"))
     assert made == ["resampled_100hz.parquet"] and _views(run) == ["resampled_100hz.parquet"]
+
+
+def test_view_names_spell_the_rate_exactly():
+    from fusionctl.plugin import view_name, view_rate
+
+    assert [view_name(r) for r in (100, 62.5, 490.0, 0.1)] == [
+        "resampled_100hz", "resampled_62.5hz", "resampled_490hz", "resampled_0.1hz"]
+    for rate in (100.0, 62.5, 1 / 3, 1e-5, 10_000.0):
+        assert view_rate(view_name(rate)) == rate
+    for name in ("resampled_100.0hz", "resampled_1e2hz", "resampled_0100hz", "resampled_infhz", "robot"):
+        assert view_rate(name) is None, name
