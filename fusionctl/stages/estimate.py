@@ -28,7 +28,7 @@ from fusionctl.estimators import (
 )
 from fusionctl.io.digest import file_sha256
 from fusionctl.io.outputs import check_output
-from fusionctl.io.parquet import read_table, write_table
+from fusionctl.io.parquet import read_metadata, read_table, write_table
 from fusionctl.rundir import RunDir, RunInfo, read_run_toml
 from fusionctl.stages.ingest import robot_sample, tool_warnings
 from fusionctl.stages.views import cached_view, view_rate_of
@@ -73,7 +73,8 @@ class AlignedStreams(Mapping):
         if name not in self._cache:
             if rate is not None:
                 self._cache[name] = cached_view(self.folder, rate, warn=_warn_stderr)
-                self._files[name] = self.folder / f"{name}.parquet"
+                if self.path(name).is_file():
+                    self._files[name] = self.path(name)
             else:
                 self._cache[name] = read_table(self._files[name])
         self._read.add(name)
@@ -321,10 +322,14 @@ def _write(aligned: AlignedRun, reg: Registry, name: str, label: str, cls: type,
     streams = aligned.streams
     if isinstance(streams, AlignedStreams):
         for s in streams.read():
-            if streams.path(s).is_file():
+            if view_rate_of(s) is None:
                 sources[f"aligned/{s}.parquet"] = file_sha256(streams.path(s))
-            else:   # a view that could not be cached: the aligned tables it was made from
-                sources.update({f"aligned/{n}": sha for n, sha in streams.metadata(s)["aligned_sha256"].items()})
+                continue
+            # a view: the aligned tables it was made from, and its file when that is the one read
+            made_from = streams.metadata(s)["aligned_sha256"]
+            sources.update({f"aligned/{n}": sha for n, sha in made_from.items()})
+            if streams.path(s).is_file() and read_metadata(streams.path(s)).get("aligned_sha256") == made_from:
+                sources[f"aligned/{s}.parquet"] = file_sha256(streams.path(s))
     cal_sha = cal_ref = None
     if ctx.calibration_file is not None:
         cal_sha = file_sha256(ctx.calibration_file)

@@ -181,3 +181,40 @@ def test_view_names_spell_the_rate_exactly():
         assert view_rate(view_name(rate)) == rate
     for name in ("resampled_100.0hz", "resampled_1e2hz", "resampled_0100hz", "resampled_infhz", "robot"):
         assert view_rate(name) is None, name
+
+
+def test_an_estimator_reading_a_view_records_what_it_was_made_from(run):
+    """A plugin reads the controller's TCP from the 62.5 Hz view; its estimate's source_sha256
+    names the view file and the aligned tables the view was made from."""
+    from dataclasses import dataclass
+
+    from fusionctl.estimators import Registry
+    from fusionctl.plugin import Estimate, Estimator
+    from fusionctl.stages.estimate import run_estimator
+
+    @dataclass(frozen=True)
+    class NoOptions:
+        """No options."""
+
+    class FromTheView(Estimator[NoOptions]):
+        """The controller's TCP on a 62.5 Hz grid."""
+
+        name = "from-the-view"
+        version = "1.0"
+        requires = ("robot",)
+        Config = NoOptions
+
+        def run(self, ctx):
+            view = ctx.aligned.view(62.5).drop_nulls("robot.actual_TCP_pose_0")
+            xyz = view.select(f"robot.actual_TCP_pose_{i}" for i in range(3)).to_numpy()
+            return Estimate(t_ns=view["t_ns"].to_numpy(), xyz=xyz)
+
+    reg = Registry()
+    reg.add(FromTheView)
+    out = run_estimator(run, "from-the-view", registry=reg)
+    est = pl.read_parquet(out)
+    assert est.height > 0 and (est["t_ns"].diff().drop_nulls() == 16_000_000).all()
+    sources = read_metadata(out)["source_sha256"]
+    folder = run / "aligned"
+    assert sources == {f"aligned/{p.name}": file_sha256(p) for p in sorted(folder.glob("*.parquet"))}
+    assert "aligned/resampled_62.5hz.parquet" in sources
