@@ -1,6 +1,14 @@
-"""Ingest: RTDE CSV throughput against a bare polars.read_csv, and peak memory of a one-hour run.
+"""Ingest: a simulated run's CPU per 6 s, RTDE CSV throughput against a bare polars.read_csv, and a one-hour run.
 
 Figures (measured in this run, on files generated in a temporary folder):
+  sim_*                           ``ingest_run`` of the simulated 150 mm/s triangle (triangle_f150_r01
+                                  of pipelines/walderich2024.toml, simulated by a child process), CPU
+                                  seconds (process_time, polars' threads included) per 6 s of recording,
+                                  medians, with the views (100/490/500 Hz) and without (``rates=()``),
+                                  interleaved with the same-run baseline: polars.read_csv of the same raw
+                                  files (goal 0.5 s per 6 s run, issue #17); a fresh process's import
+                                  and first ingest (from a child); and the CPU split of one ingest of each
+                                  kind by PROFILE_POINTS (parse, checks, clock fit, Parquet writes, views)
   rtde_file_mb, rtde_rows         the official-client CSV (118-column recipe, 500 Hz) read
   bare_polars_mb_s                polars.read_csv of that file (best of 3), the baseline
   ingest_rtde_mb_s                fusionctl's RTDE ingest of it: parse, validate, convert, hash,
@@ -233,12 +241,186 @@ def one_hour(tmp: Path) -> dict:
                                          for k in CLOCK_OFFSETS_S if k in offsets}}
 
 
+# --- a simulated run: per-6-s ingest CPU and where it goes --------------------------------------
+
+SIM_PIPELINE = Path(__file__).resolve().parents[2] / "pipelines" / "walderich2024.toml"
+SIM_RUN = "triangle_f150_r01"
+GOAL_CPU_S_PER_6S = 0.5
+VIEW_RATES_HZ = (100.0, 490.0, 500.0)       # fusionctl.stages.ingest.DEFAULT_RATES
+# bare polars.read_csv arguments of each raw format of a simulated run (separator, comment prefix)
+BARE_READ = {"rtde": (" ", None), "xsens": ("\t", "//"), "optical-daq": (",", "#"), "tracker-csv": (";", "#")}
+# (category, module, attribute): the functions ``ingest_run`` spends its time in; a category's CPU
+# is the time inside its functions minus that inside the other listed functions they call
+PROFILE_POINTS = (
+    ("read: parse and check in memory (imu, optical, tracker; the robot log's header)", "fusionctl.io.detect", "read"),
+    ("streams/: robot CSV -> Parquet streamed, other tables written", "fusionctl.io.stream", "Stream.write"),
+    ("checks: schema of written files", "fusionctl.io.parquet", "_validate_as"),
+    ("checks: robot values (bounds, finite)", "fusionctl.io.rtde", "_check_values"),
+    ("checks: robot values (bounds, finite)", "fusionctl.io.text", "check_finite"),
+    ("checks: FK vs actual_TCP_pose (tool warnings)", "fusionctl.stages.ingest", "tool_warnings"),
+    ("clock fit: reference motion (FK of the robot log)", "fusionctl.stages.align", "reference_motion"),
+    ("clock fit: device signals", "fusionctl.stages.align", "device_signals"),
+    ("clock fit: coarse search, outliers, rest", "fusionctl.stages.align", "estimate_device"),
+    ("clock fit: least-squares refinement", "fusionctl.core.timing.estimate", "refine"),
+    ("clock fit: covariances, uncertainty, window checks", "fusionctl.core.timing.estimate", "data_covariance"),
+    ("clock fit: covariances, uncertainty, window checks", "fusionctl.core.timing.estimate", "uncertainty"),
+    ("clock fit: covariances, uncertainty, window checks", "fusionctl.core.timing.estimate", "window_check"),
+    ("clock fit: mapping the times, timing.json", "fusionctl.stages.ingest", "align_streams"),
+    ("aligned/: Parquet writes", "fusionctl.stages.ingest", "write_table"),
+    ("aligned/: Parquet writes", "fusionctl.stages.ingest", "_write_aligned_robot"),
+    ("views: resampled views", "fusionctl.stages.ingest", "write_view"),
+)
+
+
+def simulate_bench_run(dest: Path) -> Path:
+    """``SIM_RUN`` of ``SIM_PIPELINE`` simulated into ``dest`` by a child process (the simulator's
+    numba start-up stays out of the process that measures the ingest)."""
+    _child("from pathlib import Path\n"
+           "from fusionctl.sim import load_simulate_spec, select_runs, simulate_run\n"
+           "from fusionctl.sim.campaign import campaign_world\n"
+           f"spec = load_simulate_spec({str(SIM_PIPELINE)!r})\n"
+           f"simulate_run(spec, campaign_world(spec), select_runs(spec, {SIM_RUN!r})[0], Path({str(dest)!r}))")
+    return dest
+
+
+def _fresh_copy(run: Path, dest: Path) -> Path:
+    """A not yet ingested copy of ``run`` (raw/ and run.toml) at ``dest``."""
+    import shutil
+
+    shutil.rmtree(dest, ignore_errors=True)
+    dest.mkdir(parents=True)
+    shutil.copytree(run / "raw", dest / "raw")
+    shutil.copy2(run / "run.toml", dest / "run.toml")
+    return dest
+
+
+def bare_reads(run: Path) -> None:
+    """polars.read_csv of every raw file of ``run`` (the baseline: reading the bytes, nothing more)."""
+    from fusionctl.rundir import read_run_toml
+
+    for dev in read_run_toml(run).devices.values():
+        sep, comment = BARE_READ[dev.format]
+        pl.read_csv(dev.file, separator=sep, comment_prefix=comment, infer_schema_length=10_000)
+
+
+class _CpuProfile:
+    """CPU seconds (process_time: polars' and the hashing thread's included) by category of
+    PROFILE_POINTS, each exclusive of the listed functions it calls; installed by ``patched``."""
+
+    def __init__(self) -> None:
+        self.cpu: dict[str, float] = {}
+        self.stack: list[list[float]] = []      # per open call: [start, CPU of listed callees]
+
+    def wrap(self, category: str, fn):
+        import functools
+        import threading
+
+        @functools.wraps(fn)
+        def timed(*args, **kwargs):
+            if threading.current_thread() is not threading.main_thread():
+                return fn(*args, **kwargs)
+            self.stack.append([time.process_time(), 0.0])
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                start, inner = self.stack.pop()
+                spent = time.process_time() - start
+                self.cpu[category] = self.cpu.get(category, 0.0) + spent - inner
+                if self.stack:
+                    self.stack[-1][1] += spent
+        return timed
+
+    def patched(self):
+        import contextlib
+        import importlib
+
+        @contextlib.contextmanager
+        def ctx():
+            undo = []
+            try:
+                for category, module, attr in PROFILE_POINTS:
+                    owner = importlib.import_module(module)
+                    *path, name = attr.split(".")
+                    for part in path:
+                        owner = getattr(owner, part)
+                    original = owner.__dict__[name]
+                    setattr(owner, name, self.wrap(category, original))
+                    undo.append((owner, name, original))
+                yield self
+            finally:
+                for owner, name, original in reversed(undo):
+                    setattr(owner, name, original)
+        return ctx()
+
+
+def _recording_s(run: Path) -> float:
+    t = pl.read_parquet(run / "streams" / "robot.parquet", columns=["t_ns"])["t_ns"]
+    return float(t.max() - t.min()) * 1e-9
+
+
+def simulated_ingest(tmp: Path, repeat: int) -> dict:
+    """``ingest_run`` of a simulated 150 mm/s triangle, CPU seconds normalised to a 6 s
+    recording (the robot log's span), with and without the resampled views (``rates=()``),
+    beside the bare reads of the same raw files, interleaved (medians of ``repeat``); the
+    first ingest of a fresh process (imports included) from a child; and the CPU split of
+    one ingest of each kind (``_CpuProfile``)."""
+    import statistics
+
+    from fusionctl.stages.ingest import ingest_run
+
+    run = simulate_bench_run(tmp / "sim")
+    raw_mb = sum(p.stat().st_size for p in (run / "raw").iterdir()) / 1e6
+    work = tmp / "sim-ingest"
+    ingest_run(_fresh_copy(run, work), rates=VIEW_RATES_HZ)       # imports and caches of this process
+    per6 = 6.0 / _recording_s(work)
+
+    def cpu(fn) -> float:
+        t0 = time.process_time()
+        fn()
+        return time.process_time() - t0
+
+    bare, views, no_views = [], [], []
+    for _ in range(repeat):
+        bare.append(cpu(lambda: bare_reads(run)))
+        _fresh_copy(run, work)
+        views.append(cpu(lambda: ingest_run(work, rates=VIEW_RATES_HZ)))
+        _fresh_copy(run, work)
+        no_views.append(cpu(lambda: ingest_run(work, rates=())))
+    med = {k: statistics.median(v) * per6 for k, v in (("bare", bare), ("views", views), ("no_views", no_views))}
+    _, _, out = _child(
+        "import time, json\nc0 = time.process_time()\nfrom fusionctl.stages.ingest import ingest_run\n"
+        f"c1 = time.process_time()\ningest_run({str(_fresh_copy(run, work))!r}, rates={VIEW_RATES_HZ!r})\n"
+        "print(json.dumps([c1 - c0, time.process_time() - c1]))")
+    import_s, first_s = json.loads(out.strip().splitlines()[-1])
+    figures = {
+        "sim_run": SIM_RUN, "sim_recording_s": round(6.0 / per6, 3), "sim_raw_mb": round(raw_mb, 2),
+        "sim_goal_cpu_s_per_6s_run": GOAL_CPU_S_PER_6S,
+        "sim_ingest_cpu_s_per_6s_run": round(med["views"], 3),
+        "sim_ingest_no_views_cpu_s_per_6s_run": round(med["no_views"], 3),
+        "sim_baseline_bare_read_cpu_s_per_6s_run": round(med["bare"], 4),
+        "sim_ingest_vs_bare_read": round(med["views"] / med["bare"], 1),
+        "sim_ingest_no_views_vs_bare_read": round(med["no_views"] / med["bare"], 1),
+        "sim_fresh_process_import_cpu_s": round(import_s, 3),
+        "sim_fresh_process_first_ingest_cpu_s_per_6s_run": round(first_s * per6, 3),
+    }
+    for label, rates in (("views", VIEW_RATES_HZ), ("no_views", ())):
+        prof = _CpuProfile()
+        _fresh_copy(run, work)
+        with prof.patched():
+            total = cpu(lambda: ingest_run(work, rates=rates))
+        split = {k: round(v * per6, 4) for k, v in sorted(prof.cpu.items(), key=lambda kv: -kv[1])}
+        split["other (plan, hashing, locks, metadata)"] = round((total - sum(prof.cpu.values())) * per6, 4)
+        figures[f"sim_profile_{label}_cpu_s_per_6s_run"] = split
+    return figures
+
+
 def run(quick: bool = False) -> dict:
     with tempfile.TemporaryDirectory(prefix="fusionctl-bench-ingest-") as tmp:
         tmp = Path(tmp)
+        figures = simulated_ingest(tmp, repeat=3 if quick else 7)
         # 139 MB at full size (the issue's reference file), 14 MB quick
         rec = write_recording(tmp / "throughput", 20.0 if quick else 200.0)
-        figures = throughput(rec / "raw" / "rtde.csv", tmp / "robot.parquet", repeat=3)
+        figures.update(throughput(rec / "raw" / "rtde.csv", tmp / "robot.parquet", repeat=3))
         if not quick:
             figures.update(one_hour(tmp))
         return figures
