@@ -513,20 +513,24 @@ def test_clock_estimate_refuses_mapping_without_offset():
 
 
 # --- memory-lean internals: the same numbers as the straightforward computation --------------
-def test_knot_spline_equals_scipy_cubic_spline_to_the_bit():
+@pytest.mark.parametrize("coefficient_bytes", [KnotSpline.COEFFICIENT_BYTES, 0])
+def test_knot_spline_equals_scipy_cubic_spline_to_the_bit(coefficient_bytes, monkeypatch):
     """KnotSpline keeps only the knot slopes and evaluates in blocks; it must give exactly
-    CubicSpline's numbers (multi-column, uneven knots, beyond the ends, on the knots)."""
+    CubicSpline's numbers (multi-column, uneven knots, beyond the ends, on the knots), with its
+    interval coefficients computed once (small splines) or at each evaluation (large ones)."""
     from scipy.interpolate import CubicSpline
 
+    monkeypatch.setattr(KnotSpline, "COEFFICIENT_BYTES", coefficient_bytes)
     rng = np.random.default_rng(12)
     # (with exactly 3 knots scipy solves a dense system whose last bits depend on the column count)
     for x in (0.3 + 0.002 * np.arange(5000), np.sort(rng.uniform(0.0, 10.0, 777)),
               np.array([0.0, 0.5, 1.5, 1.6]), np.array([1.0, 2.0])):
         y = rng.normal(size=(x.size, 4)).cumsum(axis=0)
         at = np.concatenate([rng.uniform(x[0] - 0.05, x[-1] + 0.05, 3000), x, x[::-1]])
-        mine = KnotSpline(x, y)
+        mine = KnotSpline(x, y[:, :3])        # a view whose rows are not contiguous, as the fit's basis
+        assert (mine.coefficients is None) == (coefficient_bytes == 0)
         mine.BLOCK = 333                      # several blocks, one ending mid-way
-        np.testing.assert_array_equal(mine(at), CubicSpline(x, y, axis=0)(at))
+        np.testing.assert_array_equal(mine(at), CubicSpline(x, y[:, :3], axis=0)(at))
 
 
 def test_problem_shares_spline_columns_and_predicts_as_the_stacked_spline():

@@ -25,10 +25,14 @@ class KnotSpline:
     except with exactly 3 knots, where scipy's dense solve rounds by the column count), in less
     memory: it keeps the knot slopes beside ``y`` (8 bytes per knot and column instead
     of the 32 of the polynomial coefficients, built one column at a time) and evaluates in
-    blocks of ``BLOCK`` points. A one-hour robot log is 1.8 M knots.
+    blocks of ``BLOCK`` points. A one-hour robot log is 1.8 M knots. When the two higher
+    coefficients of every interval take at most ``COEFFICIENT_BYTES`` they are computed once
+    (the fit evaluates the spline hundreds of times; a run of seconds: about 2x faster), else
+    at each evaluation for the intervals it needs (the same operations: the same bits).
     """
 
     BLOCK = 16384
+    COEFFICIENT_BYTES = 64 << 20
 
     def __init__(self, x: np.ndarray, y: np.ndarray):
         self.x = np.ascontiguousarray(x, dtype=float)
@@ -40,6 +44,30 @@ class KnotSpline:
             spl = CubicSpline(self.x, self.y[:, j])
             self.s[:-1, j] = spl.c[2]  # CubicSpline keeps the slope at each interval's left knot...
             self.last[:, j] = spl.c[:2, -1]  # ...and not the one at the last knot: keep what needs it
+        self.coefficients = None       # (c0, c1) of every interval, when they fit COEFFICIENT_BYTES
+        if 16 * (m - 1) * q <= self.COEFFICIENT_BYTES:
+            self.coefficients = self._coefficients(np.arange(m - 1))
+
+    def _coefficients(self, i: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The cubic and quadratic coefficients (c0, c1) of the intervals ``i``, computed as
+        CubicHermiteSpline does, in its order of operations (the last interval's: scipy's)."""
+        x, y, s = self.x, self.y, self.s
+        h = (x[i + 1] - x[i])[:, None]
+        s0 = np.take(s, i, axis=0)     # row gathers: np.take is 3x faster than s[i]
+        slope = np.take(y, i + 1, axis=0) - np.take(y, i, axis=0)
+        slope /= h
+        c0 = s0 + np.take(s, i + 1, axis=0)
+        c0 -= 2 * slope
+        c0 /= h
+        c1 = slope - s0
+        c1 /= h
+        c1 -= c0
+        c0 /= h
+        end = i == x.size - 2
+        if end.any():
+            c0[end] = self.last[0]
+            c1[end] = self.last[1]
+        return c0, c1
 
     def __call__(self, xe: np.ndarray) -> np.ndarray:
         """(len(xe), Q) values; beyond the knots the end polynomials extend (as CubicSpline)."""
@@ -50,29 +78,17 @@ class KnotSpline:
             xb = xe[a:a + self.BLOCK]
             i = np.searchsorted(x, xb, side="right") - 1
             np.clip(i, 0, m - 2, out=i)
-            x0 = x[i]
-            h = (x[i + 1] - x0)[:, None]
-            # the coefficients of CubicHermiteSpline, in its order of operations
-            y0, s0 = y[i], s[i]
-            slope = y[i + 1] - y0
-            slope /= h
-            c0 = s0 + s[i + 1]
-            c0 -= 2 * slope
-            c0 /= h
-            c1 = slope - s0
-            c1 /= h
-            c1 -= c0
-            c0 /= h
-            end = i == m - 2
-            if end.any():
-                c0[end] = self.last[0]
-                c1[end] = self.last[1]
-            # and PPoly's evaluation: c3 + c2 z + c1 z^2 + c0 z^3, summed in this order
-            z = (xb - x0)[:, None]
+            if self.coefficients is None:
+                c0, c1 = self._coefficients(i)
+            else:
+                c0, c1 = np.take(self.coefficients[0], i, axis=0), np.take(self.coefficients[1], i, axis=0)
+            # PPoly's evaluation: c3 + c2 z + c1 z^2 + c0 z^3, summed in this order
+            z = (xb - x[i])[:, None]
             z2 = z * z
             z3 = z2 * z
             r = out[a:a + self.BLOCK]
-            np.add(0.0, y0, out=r)
+            np.add(0.0, np.take(y, i, axis=0), out=r)
+            s0 = np.take(s, i, axis=0)
             s0 *= z
             r += s0
             c1 *= z2
