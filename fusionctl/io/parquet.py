@@ -126,7 +126,7 @@ def write_batches(batches: Iterable[pa.Table], path: str | Path, *, schema: str 
     meta: dict[str, Any] = {"version": __version__}
     if schema is not None:
         spec = schemas.get(schema)
-        spec.check_columns(pl.from_arrow(first.schema.empty_table()).schema, where=str(path))
+        spec.check_columns(pl.from_arrow(first.slice(0, 0)).schema, where=str(path))   # (no pandas import)
         meta.update(schema=spec.name, schema_version=spec.version, units=spec.units_of(first.column_names))
     meta.update(metadata or {})
     arrow_schema = first.schema.with_metadata({k.encode(): v.encode() for k, v in _encode(meta).items()})

@@ -283,7 +283,9 @@ def validate_parquet(path: str | Path, name: str) -> Schema:
     where = str(path)
     pf = pq.ParquetFile(path)
     arrow = pf.schema_arrow
-    schema = pl.from_arrow(arrow.empty_table()).schema
+    # polars' reading of the file's schema, as pl.from_arrow(arrow.empty_table()) gives, without
+    # the import of pandas that pyarrow's table construction makes (0.5 CPU-s in a fresh process)
+    schema = pl.read_parquet_schema(path)
     spec.check_columns(schema, where=where)
     index = {name: i for i, name in enumerate(arrow.names)}
     check = []
