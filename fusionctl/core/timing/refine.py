@@ -133,6 +133,9 @@ class ClockProblem:
     beside it. The problem keeps ``basis`` (no copy).
     """
 
+    MEMO = 8
+    MEMO_BYTES = 8 << 20     # a one-hour log's residuals (28 MB) are not kept
+
     def __init__(self, t_ref, basis, cols, t_dev, s_dev, sel, epoch, nuisance):
         self.channels, self.k = cols.shape
         self.cols = cols
@@ -142,6 +145,7 @@ class ClockProblem:
         self.y = s_dev[sel]
         self.epoch = epoch
         self.nuisance = nuisance
+        self._memo: list[tuple] = []     # (key, mask, fixed, residual) of the last residuals, newest first
 
     def predict(self, offset_s: float, drift_ppm: float, t_dev: np.ndarray | None = None) -> np.ndarray:
         """(N, C, K) regressors at the mapped device times; [:, :, 0] is the prediction."""
@@ -175,12 +179,23 @@ class ClockProblem:
 
     def residual(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None,
                  fixed=None) -> np.ndarray:
+        """(N, C) device samples minus the model at (offset_s, drift_ppm), read-only. The last
+        ``MEMO`` results of at most ``MEMO_BYTES`` are kept: the fit asks again for about 6 % of
+        them (a refinement starts where the last stopped, the covariance at the solution)."""
+        key = (float(offset_s).hex(), float(drift_ppm).hex())
+        for k, m, f, r in self._memo:
+            if k == key and m is mask and f is fixed:
+                return r
         if mask is None:
             pred, y = self.predict(offset_s, drift_ppm), self.y
         else:  # the spline only where it is needed (the window checks use a fraction of the samples)
             pred, y = self.predict(offset_s, drift_ppm, self.t_dev[mask]), self.y[mask]
         params = fixed if fixed is not None else self.fit_nuisance(pred, y)
-        return y - self.apply(pred, params)
+        r = y - self.apply(pred, params)
+        r.flags.writeable = False
+        if r.nbytes <= self.MEMO_BYTES:
+            self._memo = [(key, mask, fixed, r), *self._memo[:self.MEMO - 1]]
+        return r
 
 
 # Central-difference steps of the fit's Jacobian: 1 us in the offset, 0.01 ppm in the drift.
