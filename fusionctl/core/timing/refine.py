@@ -162,9 +162,12 @@ class ClockProblem:
             return T[:3, :3], T[:3, 3]
         # per channel: y = sum_k coef_k * regressor_k + bias, by least squares
         coefs = np.zeros((self.channels, self.k + 1))
+        n = len(y)
+        X = np.empty((n, self.k + 1))    # one design matrix for every channel (lstsq copies it)
         for c in range(self.channels):
-            X = np.column_stack([pred[:, c, :], np.ones(len(y))])
-            scale = np.sqrt((X * X).mean(axis=0))
+            X[:, :-1] = pred[:, c, :]
+            X[:, -1] = 1.0
+            scale = np.sqrt(np.add.reduce(X * X, axis=0) / n)   # what .mean(axis=0) computes
             scale[scale == 0] = 1.0
             X /= scale
             sol, *_ = np.linalg.lstsq(X, y[:, c], rcond=None)
