@@ -7,8 +7,9 @@ Figures (measured in this run, on files generated in a temporary folder):
                                   medians, with the views (100/490/500 Hz) and without (``rates=()``),
                                   interleaved with the same-run baseline: polars.read_csv of the same raw
                                   files (goal 0.5 s per 6 s run, issue #17); a fresh process's import
-                                  and first ingest (from a child); and the CPU split of one ingest of each
-                                  kind by PROFILE_POINTS (parse, checks, clock fit, Parquet writes, views)
+                                  and first ingest (from a child); and the CPU split of an ingest of each
+                                  kind by PROFILE_POINTS (parse, checks, clock fit, Parquet writes, views;
+                                  medians of three)
   rtde_file_mb, rtde_rows         the official-client CSV (118-column recipe, 500 Hz) read
   bare_polars_mb_s                polars.read_csv of that file (best of 3), the baseline
   ingest_rtde_mb_s                fusionctl's RTDE ingest of it: parse, validate, convert, hash,
@@ -363,7 +364,7 @@ def simulated_ingest(tmp: Path, repeat: int) -> dict:
     recording (the robot log's span), with and without the resampled views (``rates=()``),
     beside the bare reads of the same raw files, interleaved (medians of ``repeat``); the
     first ingest of a fresh process (imports included) from a child; and the CPU split of
-    one ingest of each kind (``_CpuProfile``)."""
+    an ingest of each kind (``_CpuProfile``, medians of three)."""
     import statistics
 
     from fusionctl.stages.ingest import ingest_run
@@ -404,13 +405,18 @@ def simulated_ingest(tmp: Path, repeat: int) -> dict:
         "sim_fresh_process_first_ingest_cpu_s_per_6s_run": round(first_s * per6, 3),
     }
     for label, rates in (("views", VIEW_RATES_HZ), ("no_views", ())):
-        prof = _CpuProfile()
-        _fresh_copy(run, work)
-        with prof.patched():
-            total = cpu(lambda: ingest_run(work, rates=rates))
-        split = {k: round(v * per6, 4) for k, v in sorted(prof.cpu.items(), key=lambda kv: -kv[1])}
-        split["other (plan, hashing, locks, metadata)"] = round((total - sum(prof.cpu.values())) * per6, 4)
-        figures[f"sim_profile_{label}_cpu_s_per_6s_run"] = split
+        splits: dict[str, list[float]] = {}
+        for _ in range(3):        # the median of three profiled ingests, per category
+            prof = _CpuProfile()
+            _fresh_copy(run, work)
+            with prof.patched():
+                total = cpu(lambda rates=rates: ingest_run(work, rates=rates))
+            prof.cpu["other (plan, hashing, locks, metadata)"] = total - sum(prof.cpu.values())
+            for k, v in prof.cpu.items():
+                splits.setdefault(k, []).append(v)
+        med_split = {k: statistics.median(v) * per6 for k, v in splits.items()}
+        figures[f"sim_profile_{label}_cpu_s_per_6s_run"] = {
+            k: round(v, 4) for k, v in sorted(med_split.items(), key=lambda kv: -kv[1])}
     return figures
 
 
