@@ -7,8 +7,12 @@ the first robot sample on the reference clock):
     /world/tcp/<source>           where each source puts the TCP now (moving point)
     /world/robot/chain            the kinematic chain base, link1..link6, flange, tool
     /world/robot/joints           the frame origins of that chain
-    /errors/<ref>/<axis>/<name>   estimate - reference per axis (µm); ref = tracker | truth
-    /signals/<stream>/<column>    the sensor streams as the report's streams figure shows them
+    /errors/<ref>/<axis>          estimate - reference per axis (µm), one series per estimator;
+                                  ref = tracker | truth (/errors/<ref>/<axis>/<name> per estimator
+                                  when the estimators' samples differ)
+    /signals/<stream>             the sensor streams as the report's streams figure shows them,
+                                  one series per column (/signals/<stream>/<column> when a row
+                                  is partly missing)
     /nis/<name>/<sensor>          normalised innovation squared per update
 
 A blueprint opens on 3-D views (the paths alone; the arm with them) beside tabs of
@@ -41,8 +45,19 @@ def _part(name: str) -> str:
     return rr.escape_entity_path_part(str(name))
 
 
+def _error_entities(ref: str, axis: str, series: dict) -> list[tuple[str, np.ndarray, list[str]]]:
+    """[(entity path, times, estimator names)] of one axis's errors against ``ref``: one entity
+    with a scalar per estimator when every estimator is at the same samples (the rule: errors
+    are at the reference's samples), so the time column is stored once; else one per estimator."""
+    first = next(iter(series.values())).t
+    if all(len(es.t) == len(first) and np.array_equal(es.t, first) for es in series.values()):
+        return [(f"errors/{ref}/{axis}", first, list(series))]
+    return [(f"errors/{ref}/{axis}/{_part(name)}", es.t, [name]) for name, es in series.items()]
+
+
 def run_recording(data: RunData) -> bytes:
     """Encode the run as an .rrd (with its default blueprint); empty bytes if nothing to show."""
+    import matplotlib  # loaded by the report's figures anyway
     import rerun as rr  # heavy: loaded when a recording is written
     import rerun.blueprint as rrb
 
@@ -95,27 +110,39 @@ def run_recording(data: RunData) -> bytes:
     err_views = []
     for ref, series in data.errors.items():
         for axis_i, axis in enumerate("xyz"):
-            for name, es in series.items():
-                sl = analysis.decimate(len(es.t), MAX_SERIES_POINTS)
-                path = f"errors/{ref}/{axis}/{_part(name)}"
-                rec.send_columns(path, indexes=[rr.TimeColumn("time", duration=es.t[sl])],
-                                 columns=rr.Scalars.columns(scalars=es.e[sl, axis_i] * 1e6))
-                rec.log(path, rr.SeriesLines(colors=[_rgb(colour(name))], names=[data.traces[name].label],
-                                             widths=[1.0]), static=True)
+            for path, t, names in _error_entities(ref, axis, series) if series else []:
+                sl = analysis.decimate(len(t), MAX_SERIES_POINTS)
+                scalars = np.column_stack([series[n].e[sl, axis_i] for n in names]) * 1e6
+                rec.send_columns(path, indexes=[rr.TimeColumn("time", duration=t[sl])],
+                                 columns=rr.Scalars.columns(scalars=scalars))
+                rec.log(path, rr.SeriesLines(colors=[_rgb(colour(n)) for n in names],
+                                             names=[data.traces[n].label for n in names],
+                                             widths=[1.0] * len(names)), static=True)
             if series:
                 err_views.append(rrb.TimeSeriesView(origin=f"/errors/{ref}/{axis}",
                                                     name=f"{axis} error vs {ref} (µm)"))
 
     sig_views = []
+    tab10 = matplotlib.colormaps["tab10"]     # the streams figure's colours
     for panel in data.streams:
         sl = analysis.decimate(len(panel.t), MAX_SERIES_POINTS)
-        for k, (label, values) in enumerate(panel.columns.items()):
-            path = f"signals/{_part(panel.key)}/{_part(label)}"
-            v = np.asarray(values[sl], dtype=float)
-            ok = np.isfinite(v)
-            rec.send_columns(path, indexes=[rr.TimeColumn("time", duration=panel.t[sl][ok])],
-                             columns=rr.Scalars.columns(scalars=v[ok]))
-            rec.log(path, rr.SeriesLines(names=[f"{label} ({panel.unit})"], widths=[1.0]), static=True)
+        t = panel.t[sl]
+        values = np.column_stack([np.asarray(v[sl], dtype=float) for v in panel.columns.values()])
+        finite = np.isfinite(values)
+        labels = [f"{label} ({panel.unit})" for label in panel.columns]
+        colours = [_rgb(matplotlib.colors.to_hex(tab10(k % 10))) for k in range(len(labels))]
+        if np.all(finite.all(axis=1) | ~finite.any(axis=1)):
+            # every row whole or wholly missing (a tracker dropout): one entity per stream,
+            # the time column stored once
+            ok = finite.all(axis=1)
+            groups = [(f"signals/{_part(panel.key)}", ok, values[ok], labels, colours)]
+        else:
+            groups = [(f"signals/{_part(panel.key)}/{_part(label)}", finite[:, k], values[finite[:, k], k:k + 1],
+                       [labels[k]], [colours[k]]) for k, label in enumerate(panel.columns)]
+        for path, ok, v, names, rgb in groups:
+            rec.send_columns(path, indexes=[rr.TimeColumn("time", duration=t[ok])],
+                             columns=rr.Scalars.columns(scalars=v))
+            rec.log(path, rr.SeriesLines(colors=rgb, names=names, widths=[1.0] * len(names)), static=True)
         sig_views.append(rrb.TimeSeriesView(origin=f"/signals/{_part(panel.key)}",
                                             name=f"{panel.key} ({panel.unit})"))
     for name, per in data.nis.items():

@@ -330,9 +330,12 @@ def test_recording_verifies_and_holds_the_layout(runs):
     assert ok.returncode == 0, ok.stderr
     stats = subprocess.run([rerun, "rrd", "stats", str(rrd)], capture_output=True, text=True, timeout=60).stdout
     for entity in ("/world/paths/tracker", "/world/paths/ekf", "/world/robot/chain", "/world/tcp/rpd",
-                   "/errors/tracker/x/ekf", "/errors/truth/y/fk", "/signals/imu/x", "/nis/ekf/encoder",
-                   "/viewport"):
+                   "/errors/tracker/x:", "/errors/truth/y:", "/signals/imu:", "/signals/tracker:",
+                   "/nis/ekf/encoder", "/viewport"):
         assert entity in stats, entity
+    # every estimator's errors share the reference's samples: one entity per axis, a series
+    # per estimator (the time column stored once), not one entity per estimator
+    assert "/errors/tracker/x/" not in stats and "/signals/imu/" not in stats
 
 
 def test_iso_run_draws_the_fig9_detail(runs, tmp_path):
@@ -570,3 +573,20 @@ def test_the_tracker_figure_data_are_evaluations_reference(tmp_path):
     t, e = analysis.errors_against(tr.t, tr.xyz, rpd.t, rpd.xyz)
     np.testing.assert_allclose(data.errors["tracker"]["rpd"].e, e)
     assert not any("re-mapped" in w for w in data.warnings)
+
+
+def test_recording_error_entities_share_a_time_column_only_when_the_samples_agree():
+    from fusionctl.report.model import ErrorSeries
+    from fusionctl.report.recording import _error_entities
+
+    t = np.linspace(0.0, 1.0, 11)
+    e = np.zeros((11, 3))
+    same = {"rpd": ErrorSeries(t, e), "ekf": ErrorSeries(t.copy(), e)}
+    ((path, times, names),) = _error_entities("tracker", "x", same)
+    assert path == "errors/tracker/x" and names == ["rpd", "ekf"]
+    np.testing.assert_array_equal(times, t)
+    # an estimate covering part of the reference's span has fewer samples: one entity each
+    apart = {"rpd": ErrorSeries(t, e), "ekf": ErrorSeries(t[2:], e[2:])}
+    got = _error_entities("truth", "z", apart)
+    assert [(p, list(n)) for p, _, n in got] == [("errors/truth/z/rpd", ["rpd"]), ("errors/truth/z/ekf", ["ekf"])]
+    np.testing.assert_array_equal(got[1][1], t[2:])
