@@ -13,6 +13,11 @@ report worker does: the first with an empty figure pool, then the median warm pe
 (the goal's figure), with figure reuse (``fusionctl.report.figure_pool``) and, as the
 same-run baseline, with every figure built fresh (``FUSIONCTL_REPORT_REUSE=0``).
 
+Paper-like runs: ``paper_*`` renders runs with the paper campaign's seven estimators (three
+EKFs with covariance and NIS) one after another in this process, figures reused: the warm
+per-run CPU a campaign's report worker pays, and each page's and recording's size. The
+figures' cost grows with the estimators (lines, legend entries, NIS panels, annotated bars).
+
 Floors: ``figure_floor_cpu_s`` draws the same figures (the same sizes and axes grids, as
 ``run_figures.pooled_figure`` was called for the run) with no data in them on fresh figures
 and encodes them the same way: what matplotlib's axes, ticks, labels and the PNG cost before
@@ -128,6 +133,17 @@ def _parts_cpu(run_dir: Path, repeats: int) -> dict:
             "figures_drawn": sum(f.png is not None for f in figs), "axes_drawn": sum(n_axes)}
 
 
+PAPER_ESTIMATORS = ("rpd", "fk-nominal", "fk-calibrated", "complementary", "ekf-calibrated", "ekf-elastic",
+                    "ekf-paper")   # the paper campaign's (fusionctl/pipelines/walderich2024.toml)
+
+
+def _report_kb(run_dir: Path) -> dict:
+    """KB of a rendered run report's page (index.html) and recording.rrd."""
+    report = run_dir / "report"
+    return {"page_kb": round((report / "index.html").stat().st_size / 1e3, 1),
+            "recording_kb": round((report / "recording.rrd").stat().st_size / 1e3, 1)}
+
+
 def run(quick: bool = False) -> dict:
     """Time one run report and a campaign report; returns the figures (s, ratios)."""
     from fusionctl.report.campaign_loader import load_campaign
@@ -153,6 +169,14 @@ def run(quick: bool = False) -> dict:
                          for k, p in enumerate(("circle", "triangle", "iso", "triangle")[: 1 if quick else 4])]
         fresh_first, fresh_warm = _batch_cpu(batch, reuse=False)
         reuse_first, reuse_warm = _batch_cpu(batch, reuse=True)
+        # runs like the paper campaign's (seven estimators, three EKFs with covariance and NIS,
+        # one lap at 150 mm/s): what its report workers render; the figures' cost and the
+        # page's bytes grow with the estimators, not with the samples
+        paper = [write_synthetic_run(tmp / f"paper-{p}", path=p, feed_mm_s=150.0, seed=40 + k,
+                                     estimators=PAPER_ESTIMATORS)
+                 for k, p in enumerate(("triangle", "circle", "iso", "triangle")[: 2 if quick else 4])]
+        paper_first, paper_warm = _batch_cpu(paper, reuse=True)
+        paper_sizes = {p.name.removeprefix("paper-"): _report_kb(p) for p in paper}
         load, _ = _best(lambda: load_run(one), repeats)
         robot_t = load_run(one).streams[0].t
         run_s = float(robot_t[-1] - robot_t[0])
@@ -192,6 +216,12 @@ def run(quick: bool = False) -> dict:
         "batch_warm_reuse_vs_no_reuse": round(reuse_warm / fresh_warm, 2) if fresh_warm > 0 else None,
         "batch_warm_vs_target_1cpu_s": round(reuse_warm / 1.0, 2),
         **parts,
+        "paper_runs (7 estimators, 3 with NIS)": len(paper),
+        "paper_first_run_cpu_s (empty figure pool)": round(paper_first, 3),
+        "paper_warm_per_run_cpu_s (goal 1 CPU-s)": round(paper_warm, 3),
+        "paper_warm_vs_batch_warm (3 estimators)": round(paper_warm / reuse_warm, 2) if reuse_warm > 0 else None,
+        **{f"paper_{k}_{path}": v[k] for path, v in paper_sizes.items()
+           for k in ("page_kb", "recording_kb")},
         "run_page_kb": round(page_bytes / 1e3, 1),
         "run_page_vs_target_600kb": round(page_bytes / 600e3, 2),
         "run_figures_png_kb": round(pngs / 1e3, 1),

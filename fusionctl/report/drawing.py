@@ -22,7 +22,7 @@ from fusionctl.report import figure_pool
 from fusionctl.report.model import colour
 
 DPI = 110
-PNG_COLOURS = 256         # palette of the PNGs (see encode_png)
+PNG_COLOURS = 64          # palette of the PNGs (see encode_png)
 RC = {
     "font.size": 8.5, "axes.titlesize": 9.5, "axes.labelsize": 8.5, "legend.fontsize": 8,
     "xtick.labelsize": 8, "ytick.labelsize": 8, "axes.grid": True, "grid.alpha": 0.3,

@@ -297,7 +297,7 @@ def write_synthetic_run(root: str | Path, *, path: str = "triangle", feed_mm_s: 
         # another estimator (a plugin, a relabelled built-in): the truth plus its own noise
         xyz = est_xyz[name] if name in est_xyz else tcp + rng.normal(0, 20e-6, tcp.shape)
         cols = {"t_ns": _ns(t_ref), "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}
-        if name == "ekf":
+        if name == "ekf" or name.startswith("ekf-"):     # an EKF variant carries the EKF's columns
             var = (20e-6) ** 2
             for c in ("xx", "yy", "zz"):
                 cols[f"cov_{c}"] = np.full(len(t_ref), var)

@@ -590,3 +590,30 @@ def test_recording_error_entities_share_a_time_column_only_when_the_samples_agre
     got = _error_entities("truth", "z", apart)
     assert [(p, list(n)) for p, _, n in got] == [("errors/truth/z/rpd", ["rpd"]), ("errors/truth/z/ekf", ["ekf"])]
     np.testing.assert_array_equal(got[1][1], t[2:])
+
+
+def test_figure_pngs_keep_every_source_colour_in_their_small_palette(runs):
+    """The PNGs are quantised to drawing.PNG_COLOURS colours: the background stays exactly white,
+    and every estimator's colour (fusionctl.report.model.colour) is still in the palette, exact
+    where it fills bars and within a few RGB levels where it is a thin anti-aliased line."""
+    from PIL import Image
+    import io
+
+    from fusionctl.report import drawing
+    from fusionctl.report.model import colour, palette_for
+
+    from matplotlib.colors import to_rgb
+
+    tri = runs["tri"]
+    data = load_run(tri)
+    with palette_for(data.estimators):
+        wanted = {n: np.array(to_rgb(colour(n))) * 255 for n in data.estimators}
+    for fig, tolerance in (("bars_tracker", 2.0), ("errors_tracker", 6.0)):
+        im = Image.open(io.BytesIO((tri / "report" / "figures" / f"{fig}.png").read_bytes()))
+        assert im.mode == "P"
+        used = np.unique(np.asarray(im))
+        assert len(used) <= drawing.PNG_COLOURS
+        palette = np.array(im.getpalette()).reshape(-1, 3)[used]
+        assert tuple(np.array(im.convert("RGB").getpixel((0, 0)))) == (255, 255, 255)
+        for name, rgb in wanted.items():
+            assert np.min(np.linalg.norm(palette - rgb, axis=1)) <= tolerance, (fig, name)
