@@ -97,8 +97,10 @@ def encode_png(fig: MplFigure) -> bytes:
     """The figure drawn once on its Agg canvas, as an indexed-colour PNG.
 
     The canvas is encoded directly (``savefig`` would draw the figure again) and reduced to
-    at most 256 colours: line art on white loses nothing visible, and the PNG is a third of
-    the size of the RGBA one (the page embeds every figure) and faster to compress.
+    at most ``PNG_COLOURS`` colours: line art on white loses nothing visible (every source's
+    colour stays in the palette), and the PNG is a third of the size of the RGBA one (the
+    page embeds every figure) and faster to compress; 64 rather than 256 colours merge the
+    anti-aliasing shades and make the PNG another 11-13 % smaller.
     """
     canvas = fig.canvas
     canvas.draw()

@@ -125,6 +125,8 @@ def run_recording(data: RunData) -> bytes:
     sig_views = []
     tab10 = matplotlib.colormaps["tab10"]     # the streams figure's colours
     for panel in data.streams:
+        if not panel.columns:
+            continue
         sl = analysis.decimate(len(panel.t), MAX_SERIES_POINTS)
         t = panel.t[sl]
         values = np.column_stack([np.asarray(v[sl], dtype=float) for v in panel.columns.values()])
