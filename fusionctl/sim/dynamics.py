@@ -28,6 +28,7 @@ from scipy import linalg, signal
 from scipy.interpolate import CubicSpline
 
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
+import fusionctl.sim.placements as placements
 import fusionctl.sim.stepping as stepping
 from fusionctl.sim.controller import CONTROL_RATE_HZ
 from fusionctl.sim.heldout import GearModel, structural_displacement
@@ -255,34 +256,24 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     n = len(q)
     structural = held_out is not None and any(
         x > 0 for x in (*held_out.tilt_stiffness_nm_rad, *held_out.link_bending_ei_nm2))
-    H_tool = np.empty((n, 4, 4))
-    smr = np.empty((n, 3))
-    H_os = np.empty((n_os, n, 4, 4))
     osv = np.empty((n_os, n, 3))
-    R_imu = np.empty((n, 3, 3))
     acc = np.empty((n, 3))
     rate = np.empty((n, 3))
     LOCAL, LWA = pin.ReferenceFrame.LOCAL, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-    fk, upd, vel, cacc = pin.forwardKinematics, pin.updateFramePlacement, pin.getFrameVelocity, \
-        pin.getFrameClassicalAcceleration
+    fk, vel, cacc = pin.forwardKinematics, pin.getFrameVelocity, pin.getFrameClassicalAcceleration
     os_items = list(enumerate(f_os))
-    f_flange = true_kin.frame_id("flange")
-    H_joint = np.empty((n, 7, 4, 4)) if structural else None   # joints 1-6 and the flange, per sample
     for k in range(n):
         fk(model, data, q[k], v[k], a[k])
-        if structural:
-            Hk = H_joint[k]
-            for j, M in enumerate(data.oMi.tolist()[1:7]):
-                Hk[j] = M.homogeneous
-            Hk[6] = upd(model, data, f_flange).homogeneous
-        H_tool[k] = upd(model, data, f_tool).homogeneous
-        smr[k] = upd(model, data, f_smr).translation
         for i, fid in os_items:
-            H_os[i, k] = upd(model, data, fid).homogeneous
             osv[i, k] = vel(model, data, fid, LWA).linear
-        R_imu[k] = upd(model, data, f_imu).rotation
         acc[k] = cacc(model, data, f_imu, LOCAL).linear
         rate[k] = vel(model, data, f_imu, LOCAL).angular
+    # the placements of the same samples, compiled (Pinocchio's bits, one call for all samples)
+    H_chain, H_frames = placements.placements(model, q, [true_kin.frame_id("flange"), f_tool, f_smr, f_imu, *f_os])
+    H_tool = np.ascontiguousarray(H_frames[:, 1])
+    smr = np.ascontiguousarray(H_frames[:, 2, :3, 3])
+    R_imu = np.ascontiguousarray(H_frames[:, 3, :3, :3])
+    H_os = np.ascontiguousarray(np.swapaxes(H_frames[:, 4:], 0, 1))
     # R^T g per sample (R^T of a column-major R is row-major)
     force = acc - _batched_matvec(np.swapaxes(R_imu, -1, -2), GRAVITY, fortran=False)
     tcp = H_tool[:, :3, 3].copy()
@@ -294,6 +285,7 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     if not structural:
         return DenseKinematics(t=t, tcp=tcp, smr=smr, os_velocity=osv, os_axis=osa, imu_force=force,
                                imu_rate=rate, tool_rot=np.ascontiguousarray(H_tool[:, :3, :3]))
+    H_joint = np.concatenate([H_chain, H_frames[:, :1]], axis=1)   # joints 1-6 and the flange
     f_joint = np.empty((n, 6, 3))
     rnea = pin.rnea
     for k in range(n):
