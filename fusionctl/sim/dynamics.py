@@ -28,7 +28,7 @@ from scipy import linalg, signal
 from scipy.interpolate import CubicSpline
 
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
-import fusionctl.sim.placements as placements
+import fusionctl.sim.chain as chain
 import fusionctl.sim.stepping as stepping
 from fusionctl.sim.controller import CONTROL_RATE_HZ
 from fusionctl.sim.heldout import GearModel, structural_displacement
@@ -256,24 +256,16 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     n = len(q)
     structural = held_out is not None and any(
         x > 0 for x in (*held_out.tilt_stiffness_nm_rad, *held_out.link_bending_ei_nm2))
-    osv = np.empty((n_os, n, 3))
-    acc = np.empty((n, 3))
-    rate = np.empty((n, 3))
-    LOCAL, LWA = pin.ReferenceFrame.LOCAL, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-    fk, vel, cacc = pin.forwardKinematics, pin.getFrameVelocity, pin.getFrameClassicalAcceleration
-    os_items = list(enumerate(f_os))
-    for k in range(n):
-        fk(model, data, q[k], v[k], a[k])
-        for i, fid in os_items:
-            osv[i, k] = vel(model, data, fid, LWA).linear
-        acc[k] = cacc(model, data, f_imu, LOCAL).linear
-        rate[k] = vel(model, data, f_imu, LOCAL).angular
-    # the placements of the same samples, compiled (Pinocchio's bits, one call for all samples)
-    H_chain, H_frames = placements.placements(model, q, [true_kin.frame_id("flange"), f_tool, f_smr, f_imu, *f_os])
-    H_tool = np.ascontiguousarray(H_frames[:, 1])
-    smr = np.ascontiguousarray(H_frames[:, 2, :3, 3])
-    R_imu = np.ascontiguousarray(H_frames[:, 3, :3, :3])
-    H_os = np.ascontiguousarray(np.swapaxes(H_frames[:, 4:], 0, 1))
+    # one compiled pass for all samples: Pinocchio's forwardKinematics(q, v, a) and frame
+    # getters, bit for bit (fusionctl.sim.chain), instead of reading each value back per sample
+    fk = chain.chain_kinematics(model, q, v, a, [true_kin.frame_id("flange"), f_tool, f_smr, f_imu, *f_os])
+    H_tool = np.ascontiguousarray(fk.frames[:, 1])
+    smr = np.ascontiguousarray(fk.frames[:, 2, :3, 3])
+    R_imu = np.ascontiguousarray(fk.frames[:, 3, :3, :3])
+    H_os = np.ascontiguousarray(np.swapaxes(fk.frames[:, 4:], 0, 1))
+    osv = np.ascontiguousarray(np.swapaxes(fk.lwa_linear[:, 4:], 0, 1))
+    acc = np.ascontiguousarray(fk.local_classical[:, 3])
+    rate = np.ascontiguousarray(fk.local_velocity[:, 3, 3:])
     # R^T g per sample (R^T of a column-major R is row-major)
     force = acc - _batched_matvec(np.swapaxes(R_imu, -1, -2), GRAVITY, fortran=False)
     tcp = H_tool[:, :3, 3].copy()
@@ -285,7 +277,7 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     if not structural:
         return DenseKinematics(t=t, tcp=tcp, smr=smr, os_velocity=osv, os_axis=osa, imu_force=force,
                                imu_rate=rate, tool_rot=np.ascontiguousarray(H_tool[:, :3, :3]))
-    H_joint = np.concatenate([H_chain, H_frames[:, :1]], axis=1)   # joints 1-6 and the flange
+    H_joint = np.concatenate([fk.joints, fk.frames[:, :1]], axis=1)   # joints 1-6 and the flange
     f_joint = np.empty((n, 6, 3))
     rnea = pin.rnea
     for k in range(n):
