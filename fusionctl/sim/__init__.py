@@ -20,7 +20,8 @@ _FROM = {"run_seed": "campaign", "select_runs": "campaign", "simulate_campaign":
          **{name: "spec" for name in ("SECTIONS", "RunGroup", "RunSpec", "SimulateSpec", "load_simulate_spec",
                                       "parse_simulate", "run_name", "single_path_spec")}}
 
-__all__ = sorted(_FROM)
+__all__ = ["SECTIONS", "RunGroup", "RunSpec", "SimulateSpec", "load_simulate_spec", "parse_simulate", "run_name",
+           "run_seed", "select_runs", "simulate_campaign", "simulate_run", "single_path_spec"]
 
 
 def __getattr__(name: str):

@@ -80,15 +80,56 @@ def _act_inv(X: np.ndarray, m: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> 
 
 
 @_compiled
+def _inertia_times(I: np.ndarray, m: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
+    """out = I m (spatial inertia times motion): f = mass (v - c x w), n = I_c w + c x f."""
+    _cross(I[1:4], m[3:], tmp)
+    for r in range(3):
+        out[r] = I[0] * (m[r] - tmp[r])
+    out[3] = I[4] * m[3] + I[5] * m[4] + I[7] * m[5]
+    out[4] = I[5] * m[3] + I[6] * m[4] + I[8] * m[5]
+    out[5] = I[7] * m[3] + I[8] * m[4] + I[9] * m[5]
+    _cross(I[1:4], out[:3], tmp)
+    for r in range(3):
+        out[3 + r] = out[3 + r] + tmp[r]
+
+
+@_compiled
+def _motion_cross_force(m: np.ndarray, f: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
+    """out = m x* f: (w x f_lin, w x f_ang + v x f_lin)."""
+    _cross(m[3:], f[:3], out[:3])
+    _cross(m[3:], f[3:], out[3:])
+    _cross(m[:3], f[:3], tmp)
+    for r in range(3):
+        out[3 + r] = out[3 + r] + tmp[r]
+
+
+@_compiled
+def _act_force(X: np.ndarray, f: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
+    """out = X f for the force f = (linear, angular): (R f_lin, R f_ang + t x (R f_lin))."""
+    _rot_vec(X, f[:3], out[:3])
+    _rot_vec(X, f[3:], out[3:])
+    _cross(X[:3, 3], out[:3], tmp)
+    for r in range(3):
+        out[3 + r] = out[3 + r] + tmp[r]
+
+
+@_compiled
 def chain_kernel(q: np.ndarray, v: np.ndarray, a: np.ndarray, joint_placements: np.ndarray, parents: np.ndarray,
                  frame_placements: np.ndarray, frame_joints: np.ndarray, joints_out: np.ndarray,
-                 frames_out: np.ndarray, lwa_linear: np.ndarray, local_velocity: np.ndarray,
-                 local_classical: np.ndarray) -> None:
-    """The arrays of ``chain_kinematics`` (its docstring), written into the ``*_out`` arrays."""
+                 gravity: np.ndarray, inertias: np.ndarray, frames_out: np.ndarray, lwa_linear: np.ndarray,
+                 local_velocity: np.ndarray, local_classical: np.ndarray, joint_forces: np.ndarray) -> None:
+    """The arrays of ``chain_kinematics`` (its docstring), written into the output arrays.
+    ``inertias`` (nj, 10): mass, lever (3), rotational inertia about the lever (xx, xy, yy, xz,
+    yz, zz); the joint forces are computed when ``joint_forces`` has n rows (else none)."""
     nj = joint_placements.shape[0]
     local = np.zeros((nj, 4, 4))
     vel = np.zeros((nj, 6))
     acc = np.zeros((nj, 6))
+    acc_gf = np.zeros((nj, 6))
+    force = np.zeros((nj, 6))
+    h = np.empty(6)
+    minus_g = -gravity
+    forces = joint_forces.shape[0] == q.shape[0]
     m = np.empty(6)
     t3 = np.empty(3)
     x3 = np.empty(3)
@@ -126,9 +167,27 @@ def chain_kernel(q: np.ndarray, v: np.ndarray, a: np.ndarray, joint_placements: 
             ai[3] = w * vi[4]
             ai[4] = -w * vi[3]
             ai[5] = 0.0 + a[k, i]
+            if forces:   # RNEA's forward pass: the same, from the base's -gravity
+                acc_gf[i] = ai
+                _act_inv(L, acc_gf[p] if p >= 0 else minus_g, m, t3)
+                for r in range(6):
+                    acc_gf[i, r] = acc_gf[i, r] + m[r]
+                _inertia_times(inertias[i], vi, h, t3)
+                _inertia_times(inertias[i], acc_gf[i], force[i], t3)
+                _motion_cross_force(vi, h, m, t3)
+                for r in range(6):
+                    force[i, r] = force[i, r] + m[r]
             _act_inv(L, acc[p] if p >= 0 else zero, m, t3)
             for r in range(6):
                 ai[r] = ai[r] + m[r]
+        if forces:       # RNEA's backward pass: f_parent += liMi f_i
+            for i in range(nj - 1, -1, -1):
+                joint_forces[k, i] = force[i]
+                p = parents[i]
+                if p >= 0:
+                    _act_force(local[i], force[i], m, t3)
+                    for r in range(6):
+                        force[p, r] = force[p, r] + m[r]
         for f in range(frame_placements.shape[0]):
             F = frame_placements[f]
             j = frame_joints[f]
@@ -159,11 +218,15 @@ class ChainKinematics(NamedTuple):
     lwa_linear: np.ndarray
     local_velocity: np.ndarray
     local_classical: np.ndarray
+    joint_forces: np.ndarray | None
 
 
-def chain_kinematics(model, q: np.ndarray, v: np.ndarray, a: np.ndarray, frame_ids: list[int]) -> ChainKinematics:
+def chain_kinematics(model, q: np.ndarray, v: np.ndarray, a: np.ndarray, frame_ids: list[int], *,
+                     forces: bool = False) -> ChainKinematics:
     """What ``pinocchio.forwardKinematics(model, data, q[k], v[k], a[k])`` and the frame getters
-    give for every row k of ``q``, ``v``, ``a`` (n, nj: rad, rad/s, rad/s^2), bit for bit.
+    give for every row k of ``q``, ``v``, ``a`` (n, nj: rad, rad/s, rad/s^2), bit for bit;
+    ``forces``: also ``joint_forces`` (n, nj, 6) (N, N m) = ``data.f[1:]`` (local frames) after
+    ``pinocchio.rnea(model, data, q[k], v[k], a[k])``, else None.
     ``model``: revolute-z joints only, frames on joints (else ValueError)."""
     kinds = {j.shortname() for j in model.joints[1:]}
     if kinds != {"JointModelRZ"}:
@@ -179,7 +242,11 @@ def chain_kinematics(model, q: np.ndarray, v: np.ndarray, a: np.ndarray, frame_i
     frame_joints = np.array([f.parentJoint - 1 for f in frames], dtype=np.int64)
     q, v, a = (np.ascontiguousarray(x, dtype=float).reshape(-1, nj) for x in (q, v, a))
     n = len(q)
+    inertias = np.array([[I.mass, *I.lever, I.inertia[0, 0], I.inertia[0, 1], I.inertia[1, 1], I.inertia[0, 2],
+                          I.inertia[1, 2], I.inertia[2, 2]] for I in list(model.inertias)[1:nj + 1]], dtype=float)
+    gravity = np.array(model.gravity.vector, dtype=float)
     out = ChainKinematics(np.empty((n, nj, 4, 4)), np.empty((n, nf, 4, 4)), np.empty((n, nf, 3)),
-                          np.empty((n, nf, 6)), np.empty((n, nf, 3)))
-    chain_kernel(q, v, a, joint_placements, parents, frame_placements, frame_joints, *out)
-    return out
+                          np.empty((n, nf, 6)), np.empty((n, nf, 3)), np.empty((n if forces else 0, nj, 6)))
+    chain_kernel(q, v, a, joint_placements, parents, frame_placements, frame_joints, out.joints, gravity, inertias,
+                 *out[1:])
+    return out if forces else out._replace(joint_forces=None)

@@ -241,24 +241,24 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     (RNEA of the true model at each instant); the IMU's orientation change (1e-5 rad, a
     1e-4 m/s^2 change of its gravity projection, below its noise) is not applied.
 
-    Cost: Pinocchio is called per sample (it has no batch API for these), so the loop reads
-    each frame once (a placement as one 4x4) and leaves the small products (R^T g, the joint
-    moments R f) to batched numpy afterwards, item layouts kept (``_batched_matvec``).
-
-    The structural model takes each sample's joint placements from the placement pass
-    (``pinocchio.rnea`` leaves ``data.oMi`` as it was, so they are read there, not after it)."""
+    Cost: Pinocchio has no batch API for these, and reading its results back one value at a
+    time cost about ten times its own computation: ``fusionctl.sim.chain`` computes the same
+    placements, frame velocities and accelerations and RNEA's joint forces for all samples in
+    one compiled call, bit for bit. The small products (R^T g, the joint moments R f) are
+    batched numpy, item layouts kept (``_batched_matvec``). The structural model takes each
+    sample's joint placements and joint forces at that sample's own state."""
     step = int(states.substeps // (DENSE_RATE_HZ / CONTROL_RATE_HZ))
     q, v, a = states.q_link[::step], states.qd_link[::step], states.qdd_link[::step]
-    model, data = true_kin.model, true_kin.data
+    model = true_kin.model
     f_tool, f_smr, f_imu = (true_kin.frame_id(f) for f in ("tool", "smr", "imu"))
     f_os = [true_kin.frame_id(name) for name in true_kin.optical_names]
     n_os = len(f_os)
-    n = len(q)
     structural = held_out is not None and any(
         x > 0 for x in (*held_out.tilt_stiffness_nm_rad, *held_out.link_bending_ei_nm2))
     # one compiled pass for all samples: Pinocchio's forwardKinematics(q, v, a) and frame
     # getters, bit for bit (fusionctl.sim.chain), instead of reading each value back per sample
-    fk = chain.chain_kinematics(model, q, v, a, [true_kin.frame_id("flange"), f_tool, f_smr, f_imu, *f_os])
+    fk = chain.chain_kinematics(model, q, v, a, [true_kin.frame_id("flange"), f_tool, f_smr, f_imu, *f_os],
+                                forces=structural)
     H_tool = np.ascontiguousarray(fk.frames[:, 1])
     smr = np.ascontiguousarray(fk.frames[:, 2, :3, 3])
     R_imu = np.ascontiguousarray(fk.frames[:, 3, :3, :3])
@@ -278,13 +278,7 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
         return DenseKinematics(t=t, tcp=tcp, smr=smr, os_velocity=osv, os_axis=osa, imu_force=force,
                                imu_rate=rate, tool_rot=np.ascontiguousarray(H_tool[:, :3, :3]))
     H_joint = np.concatenate([fk.joints, fk.frames[:, :1]], axis=1)   # joints 1-6 and the flange
-    f_joint = np.empty((n, 6, 3))
-    rnea = pin.rnea
-    for k in range(n):
-        rnea(model, data, q[k], v[k], a[k])   # data.f: the joint forces (local frames); oMi untouched
-        Fk = f_joint[k]
-        for j, f in enumerate(data.f.tolist()[1:7]):
-            Fk[j] = f.angular
+    f_joint = np.ascontiguousarray(fk.joint_forces[:, :, 3:])   # RNEA's joint moments (local frames)
     rot = np.ascontiguousarray(H_tool[:, :3, :3])
     origins = np.ascontiguousarray(H_joint[:, :, :3, 3])
     axes = np.ascontiguousarray(H_joint[:, :6, :3, 2])

@@ -2,7 +2,7 @@
 
 The expectation is Pinocchio itself: ``forwardKinematics(q, v, a)`` then ``data.oMi``,
 ``updateFramePlacement``, ``getFrameVelocity`` and ``getFrameClassicalAcceleration`` for the
-same joint states, compared bit for bit (not to a tolerance), on the true and the controller
+same joint states (and ``rnea``'s joint forces), compared bit for bit (not to a tolerance), on the true and the controller
 model of the paper pipeline, on angles over several turns and at rest (signed zeros).
 """
 
@@ -38,7 +38,8 @@ def test_chain_kinematics_are_pinocchios_bit_for_bit(world, which):
     q, v, a = rng.uniform(-7.0, 7.0, (400, 6)), rng.normal(0.0, 1.0, (400, 6)), rng.normal(0.0, 5.0, (400, 6))
     q[0] = v[0] = a[0] = 0.0                  # exact zeros: signed zeros in the products
     v[1] = a[1] = 0.0                         # at rest in a pose
-    out = chain_kinematics(model, q, v, a, fids)
+    out = chain_kinematics(model, q, v, a, fids, forces=True)
+    assert chain_kinematics(model, q[:2], v[:2], a[:2], fids).joint_forces is None
     assert out.joints.shape == (400, 6, 4, 4) and out.frames.shape == (400, len(fids), 4, 4)
     for k in range(len(q)):
         pin.forwardKinematics(model, data, q[k], v[k], a[k])
@@ -52,6 +53,9 @@ def test_chain_kinematics_are_pinocchios_bit_for_bit(world, which):
                 where
             assert _bits(out.local_classical[k, j]) == \
                 _bits(pin.getFrameClassicalAcceleration(model, data, fid, LOCAL).linear), where
+        pin.rnea(model, data, q[k], v[k], a[k])
+        for i in range(6):
+            assert _bits(out.joint_forces[k, i]) == _bits(data.f[i + 1].vector), (k, i)
 
 
 def test_the_flange_is_where_the_dh_product_puts_it_and_moves_as_its_finite_difference(world):
