@@ -7,14 +7,17 @@ span). Same-run baselines, interleaved with the measured runs so both see the sa
 ``before``: ``simulate_run(reference=True)``, the numpy loops and per-value writers this
 change replaced (fusionctl.sim.reference), its bytes checked identical to the fast run's;
 ``floor``: what the run cannot avoid while its outputs stay byte-identical, timed bare: the
-Pinocchio calls it must make (ABA per integration step, forwardKinematics per 2 kHz sample,
-RNEA per sample with held-out structure, from Python, as there is no batch API for them) and
-the bulk formatting of as many RTDE floats (``rtde_python_repr`` is ``repr`` of them, what the
-format is defined by). ``*_vs_bare_*``: a stage over its bare Pinocchio calls; the rest is
-reading results out of Pinocchio (about 0.5-1 us per value read, ten reads per sample). CPU seconds
-(``process_time``), medians of repetitions; the machine is shared, so read the ratios. The
-first run of a process also pays numba's import and start-up (compiled stepping): reported
-apart, from a fresh process, once per worker.
+Pinocchio ABA call per integration step (from Python: the integration is sequential and ABA is
+not reimplemented), one pass of the compiled chain kinematics over the 2 kHz samples
+(``fusionctl.sim.chain``: Pinocchio's placements, frame velocities and accelerations and, with
+held-out structure, RNEA's joint forces, bit for bit) and the bulk formatting of as many RTDE
+floats (``rtde_python_repr`` is ``repr`` of them, what the format is defined by). The bare
+Pinocchio calls the kinematics made before (forwardKinematics and RNEA per sample) are timed
+too (``kinematics_vs_pinocchio_calls``: the kinematics stage, structural model and IMU products
+included, over them). ``*_vs_bare_*``: a stage over its floor. CPU
+seconds (``process_time``), medians of repetitions; the machine is shared, so read the ratios.
+The first run of a process also pays numba's import and start-up (compiled stepping and chain
+kinematics): reported apart, from a fresh process, once per worker.
 
 Part 2 (``campaign_*``): ``simulate_campaign`` with two workers (quick: one run of each path),
 per-run CPU seconds and the per-stage split; baseline in the same process: the bare cost of the
@@ -37,7 +40,7 @@ import numpy as np
 import pinocchio as pin
 
 from fusionctl.sim import load_simulate_spec, parse_simulate, select_runs, simulate_campaign, simulate_run
-from fusionctl.sim import controller, dynamics, writers
+from fusionctl.sim import chain, controller, dynamics, writers
 from fusionctl.sim.campaign import MARGIN_S, campaign_world, run_world
 from fusionctl.sim.controller import CONTROL_RATE_HZ
 from fusionctl.sim.dynamics import substeps_for
@@ -94,6 +97,11 @@ def _floors(spec, run) -> dict[str, float]:
         for _ in range(n_dense):
             rnea(model, data, q, v, a)
     t2 = time.process_time()
+    frames = [kin.frame_id(f) for f in ("flange", "tool", "smr", "imu", *kin.optical_names)]
+    qs, vs, as_ = (np.repeat(x[None], n_dense, axis=0) for x in (q, v, a))
+    t_chain = time.process_time()
+    chain.chain_kinematics(model, qs, vs, as_, frames, forces=structural)
+    t_chain = time.process_time() - t_chain
     n_rows = len(cmd.t) - int(round(pre * CONTROL_RATE_HZ)) * 2
     floats = np.random.default_rng(0).normal(0.0, 1.0, (n_rows, 67))
     t3 = time.process_time()
@@ -101,26 +109,40 @@ def _floors(spec, run) -> dict[str, float]:
     t4 = time.process_time()
     repr(floats.tolist())
     t5 = time.process_time()
-    return {"aba_s": t1 - t0, "kinematics_s": t2 - t1, "rtde_format_s": t4 - t3, "rtde_python_repr_s": t5 - t4,
+    return {"aba_s": t1 - t0, "kinematics_s": t_chain, "pinocchio_fk_rnea_s": t2 - t1, "rtde_format_s": t4 - t3,
+            "rtde_python_repr_s": t5 - t4,
             "steps": n_steps, "dense": n_dense, "structural": structural}
 
 
-def _first_run_overhead_s() -> float:
-    """CPU seconds of numba's import and first compiled call in a fresh process (once per worker);
+def _first_run_overhead_s() -> dict[str, float]:
+    """CPU seconds of numba's import, its start-up with the first compiled call (the stepping, from
+    numba's cache) and the chain kinematics' first call in a fresh process (once per worker);
     numpy, scipy, pinocchio, polars and pyarrow are imported before the clock starts."""
     code = ("import numpy as np, scipy.signal, scipy.interpolate, scipy.linalg, pinocchio, polars, pyarrow\n"
             "import time\n"
-            "t = time.process_time()\n"
-            "from fusionctl.sim import stepping\n"
+            "t0 = time.process_time()\n"
+            "import numba\n"
+            "t1 = time.process_time()\n"
+            "from fusionctl.sim import chain, stepping\n"
             "z = np.zeros(6); d = np.zeros((2, 6))\n"
             "stepping.linear_torque(0, d, z, z, z.copy(), z.copy(), z.copy())\n"
-            "print(time.process_time() - t)\n")
+            "t2 = time.process_time()\n"
+            "from fusionctl.core.kinematics import RobotKinematics\n"
+            "from fusionctl.robots import load_robot\n"
+            "kin = RobotKinematics(load_robot('ur5e'))\n"
+            "t3 = time.process_time()\n"
+            "chain.chain_kinematics(kin.model, d, d, d, [kin.frame_id('tool')], forces=True)\n"
+            "t4 = time.process_time()\n"
+            "print(t1 - t0, t2 - t1, t4 - t3)\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
     try:
         res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
-        return float(res.stdout.split()[-1])
-    except (subprocess.CalledProcessError, ValueError, IndexError):
-        return float("nan")
+        imp, start, first_chain = (float(x) for x in res.stdout.split()[-3:])
+    except (subprocess.CalledProcessError, ValueError):
+        return {"first_run_in_a_process_extra_cpu_s": float("nan")}
+    return {"first_run_in_a_process_extra_cpu_s": round(imp + start + first_chain, 3),
+            "first_run_split_cpu_s": {"numba_import": round(imp, 3), "numba_start_and_stepping_cache": round(start, 3),
+                                      "chain_kinematics_cache": round(first_chain, 3)}}
 
 
 def _profile_run(realism: str, reps: int, tmp: Path) -> dict:
@@ -165,12 +187,15 @@ def _profile_run(realism: str, reps: int, tmp: Path) -> dict:
         f"{p}_floor_cpu_s": round(med(floor), 3),
         f"{p}_floor_cpu_s_per_6s_run": round(med(floor) * per6, 3),
         f"{p}_floor_split_cpu_s": {"pinocchio_aba": round(med([f["aba_s"] for f in floors]), 3),
-                                   "pinocchio_fk_rnea": round(med([f["kinematics_s"] for f in floors]), 3),
+                                   "compiled_chain_kinematics": round(med([f["kinematics_s"] for f in floors]), 3),
                                    "rtde_bulk_format": round(med([f["rtde_format_s"] for f in floors]), 3)},
         f"{p}_rtde_python_repr_cpu_s": round(med([f["rtde_python_repr_s"] for f in floors]), 3),
         f"{p}_dynamics_vs_bare_aba": round(med([t.dynamics for t in fast]) / med([f["aba_s"] for f in floors]), 2),
-        f"{p}_kinematics_vs_bare_fk_rnea": round(med([t.kinematics for t in fast])
-                                                 / med([f["kinematics_s"] for f in floors]), 2),
+        f"{p}_kinematics_vs_bare_chain": round(med([t.kinematics for t in fast])
+                                               / med([f["kinematics_s"] for f in floors]), 2),
+        f"{p}_pinocchio_fk_rnea_calls_cpu_s": round(med([f["pinocchio_fk_rnea_s"] for f in floors]), 3),
+        f"{p}_kinematics_vs_pinocchio_calls": round(med([t.kinematics for t in fast])
+                                                    / med([f["pinocchio_fk_rnea_s"] for f in floors]), 2),
         f"{p}_integration_steps": floors[0]["steps"],
         f"{p}_dense_samples": floors[0]["dense"],
         f"{p}_vs_floor": round(med(cpu) / med(floor), 2),
@@ -220,7 +245,7 @@ def run(quick: bool = False) -> dict:
                      "load_average_1min_start": round(os.getloadavg()[0], 2)}
         for realism in ("held-out", "matched"):
             out.update(_profile_run(realism, reps, tmp))
-        out["first_run_in_a_process_extra_cpu_s"] = round(_first_run_overhead_s(), 3)
+        out.update(_first_run_overhead_s())
         out.update(_campaign(quick, tmp))
         out["load_average_1min_end"] = round(os.getloadavg()[0], 2)
         return out
