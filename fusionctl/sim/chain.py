@@ -115,8 +115,8 @@ def _act_force(X: np.ndarray, f: np.ndarray, out: np.ndarray, tmp: np.ndarray) -
 
 @_compiled
 def chain_kernel(q: np.ndarray, v: np.ndarray, a: np.ndarray, joint_placements: np.ndarray, parents: np.ndarray,
-                 frame_placements: np.ndarray, frame_joints: np.ndarray, joints_out: np.ndarray,
-                 gravity: np.ndarray, inertias: np.ndarray, frames_out: np.ndarray, lwa_linear: np.ndarray,
+                 inertias: np.ndarray, gravity: np.ndarray, frame_placements: np.ndarray, frame_joints: np.ndarray,
+                 joints_out: np.ndarray, frames_out: np.ndarray, lwa_linear: np.ndarray,
                  local_velocity: np.ndarray, local_classical: np.ndarray, joint_forces: np.ndarray) -> None:
     """The arrays of ``chain_kinematics`` (its docstring), written into the output arrays.
     ``inertias`` (nj, 10): mass, lever (3), rotational inertia about the lever (xx, xy, yy, xz,
@@ -247,6 +247,5 @@ def chain_kinematics(model, q: np.ndarray, v: np.ndarray, a: np.ndarray, frame_i
     gravity = np.array(model.gravity.vector, dtype=float)
     out = ChainKinematics(np.empty((n, nj, 4, 4)), np.empty((n, nf, 4, 4)), np.empty((n, nf, 3)),
                           np.empty((n, nf, 6)), np.empty((n, nf, 3)), np.empty((n if forces else 0, nj, 6)))
-    chain_kernel(q, v, a, joint_placements, parents, frame_placements, frame_joints, out.joints, gravity, inertias,
-                 *out[1:])
+    chain_kernel(q, v, a, joint_placements, parents, inertias, gravity, frame_placements, frame_joints, *out)
     return out if forces else out._replace(joint_forces=None)

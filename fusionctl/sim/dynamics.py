@@ -149,16 +149,17 @@ def link_loop_linear(model, data, q0: np.ndarray, drive: np.ndarray, K: np.ndarr
     a(q_k, v_k), then q from the new v. (q_l, v_l, a_l) on every step. The arithmetic around
     ABA is one compiled call per step (``fusionctl.sim.stepping``), q, v, tau updated in place."""
     n = len(drive)
-    ql, vl, al = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6))
-    q = np.array(q0, dtype=float)
-    v = np.zeros(6)
-    tau = np.empty(6)
+    out = np.empty((3, n, 6))
+    state = np.zeros((3, 6))                 # rows q, v, tau: updated in place by the compiled step
+    state[0] = q0
+    q, v, tau = state                        # views handed to ABA
     drive = np.ascontiguousarray(drive, dtype=float)
-    K, D = np.ascontiguousarray(K, dtype=float), np.ascontiguousarray(D, dtype=float)
-    stepping.linear_torque(0, drive, K, D, q, v, tau)
+    KD = np.ascontiguousarray(np.vstack([K, D]), dtype=float)
+    stepping.linear_torque(0, drive, KD, state)
     aba, step = pin.aba, stepping.linear_step
     for k in range(n):
-        step(k, aba(model, data, q, v, tau), h, drive, K, D, q, v, tau, ql, vl, al)
+        step(k, aba(model, data, q, v, tau), h, drive, KD, state, out)
+    ql, vl, al = out
     return ql, vl, al
 
 
@@ -168,20 +169,19 @@ def link_loop_gear(model, data, q0: np.ndarray, qo: np.ndarray, vo: np.ndarray, 
     torque = spring(d) + T_h z + D (v_o - v), a = ABA, then symplectic Euler; all but ABA in one
     compiled call. (q_l, v_l, a_l, torque) on every step."""
     n = len(qo)
-    q = np.array(q0, dtype=float)
-    v = np.zeros(6)
-    z = np.zeros(6)
-    qo, vo = np.ascontiguousarray(qo, dtype=float), np.ascontiguousarray(vo, dtype=float)
-    d_prev = qo[0] - q
+    drive = np.ascontiguousarray(np.stack([qo, vo]), dtype=float)   # q_o, v_o
+    state = np.zeros((5, 6))                 # rows q, v, z, d_prev, torque: updated in place
+    state[0] = q0
+    state[3] = drive[0, 0] - state[0]
+    q, v, torque = state[0], state[1], state[4]   # views handed to ABA
     P = np.ascontiguousarray(np.vstack([gear.K1, gear.K2, gear.K3, gear.T1, gear.T2, gear.d1, gear.d2,
                                         gear.hysteresis_torque, D]), dtype=float)
     out = np.empty((4, n, 6))
-    torque = np.empty(6)
     sigma = float(gear.hysteresis_sigma)
-    stepping.gear_torque(0, qo, vo, q, v, z, d_prev, P, sigma, torque)
+    stepping.gear_torque(0, drive, state, P, sigma)
     aba, step = pin.aba, stepping.gear_step
     for k in range(n):
-        step(k, aba(model, data, q, v, torque), h, qo, vo, q, v, z, d_prev, P, sigma, torque, out)
+        step(k, aba(model, data, q, v, torque), h, drive, state, P, sigma, out)
     ql, vl, al, tau = out
     return ql, vl, al, tau
 
