@@ -17,6 +17,9 @@ no FMA) performs, in the same order:
 - a frame's velocity in LOCAL_WORLD_ALIGNED ``R_i (v + w x t_f)``, in LOCAL ``X_f^-1 v_i``, its
   classical acceleration in LOCAL ``X_f^-1 a_i`` plus ``w x v`` of the LOCAL velocity.
 
+The small helpers are inlined into the kernel (``compiled(inline=True)``): as calls, each
+passed its array views with reference counting, and the pass took 1.7x as long.
+
 IEEE double, no fastmath (no reassociation, no fused multiply-add), sin and cos from the C
 library as Pinocchio's: tests/stages/test_sim_chain.py checks every output's bits against
 Pinocchio.
@@ -32,7 +35,7 @@ import numpy as np
 from fusionctl.core.filters.ekf_compiled import compiled as _compiled
 
 
-@_compiled
+@_compiled(inline=True)
 def _dot3(A: np.ndarray, r: int, B: np.ndarray, c: int) -> float:
     """Row r of A times column c of B (3 terms) in Eigen's order for that row."""
     if r < 2:
@@ -40,7 +43,7 @@ def _dot3(A: np.ndarray, r: int, B: np.ndarray, c: int) -> float:
     return A[r, 0] * B[0, c] + (A[r, 1] * B[1, c] + A[r, 2] * B[2, c])
 
 
-@_compiled
+@_compiled(inline=True)
 def _rot_vec(R: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
     """out = R[:3, :3] x (Eigen's order per row)."""
     out[0] = (R[0, 0] * x[0] + R[0, 1] * x[1]) + R[0, 2] * x[2]
@@ -48,14 +51,14 @@ def _rot_vec(R: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
     out[2] = R[2, 0] * x[0] + (R[2, 1] * x[1] + R[2, 2] * x[2])
 
 
-@_compiled
+@_compiled(inline=True)
 def _cross(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
     out[0] = a[1] * b[2] - a[2] * b[1]
     out[1] = a[2] * b[0] - a[0] * b[2]
     out[2] = a[0] * b[1] - a[1] * b[0]
 
 
-@_compiled
+@_compiled(inline=True)
 def _compose(P: np.ndarray, L: np.ndarray, out: np.ndarray) -> None:
     """out = P * L for 4x4 homogeneous placements (rotation R_P R_L, translation t_P + R_P t_L)."""
     for r in range(3):
@@ -68,7 +71,7 @@ def _compose(P: np.ndarray, L: np.ndarray, out: np.ndarray) -> None:
     out[3, 3] = 1.0
 
 
-@_compiled
+@_compiled(inline=True)
 def _act_inv(X: np.ndarray, m: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
     """out = X^-1 m for the motion m = (linear, angular): (R^T (v - t x w), R^T w)."""
     _cross(X[:3, 3], m[3:], tmp)
@@ -79,7 +82,7 @@ def _act_inv(X: np.ndarray, m: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> 
         out[3 + r] = (X[0, r] * m[3] + X[1, r] * m[4]) + X[2, r] * m[5]
 
 
-@_compiled
+@_compiled(inline=True)
 def _inertia_times(I: np.ndarray, m: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
     """out = I m (spatial inertia times motion): f = mass (v - c x w), n = I_c w + c x f."""
     _cross(I[1:4], m[3:], tmp)
@@ -93,7 +96,7 @@ def _inertia_times(I: np.ndarray, m: np.ndarray, out: np.ndarray, tmp: np.ndarra
         out[3 + r] = out[3 + r] + tmp[r]
 
 
-@_compiled
+@_compiled(inline=True)
 def _motion_cross_force(m: np.ndarray, f: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
     """out = m x* f: (w x f_lin, w x f_ang + v x f_lin)."""
     _cross(m[3:], f[:3], out[:3])
@@ -103,7 +106,7 @@ def _motion_cross_force(m: np.ndarray, f: np.ndarray, out: np.ndarray, tmp: np.n
         out[3 + r] = out[3 + r] + tmp[r]
 
 
-@_compiled
+@_compiled(inline=True)
 def _act_force(X: np.ndarray, f: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
     """out = X f for the force f = (linear, angular): (R f_lin, R f_ang + t x (R f_lin))."""
     _rot_vec(X, f[:3], out[:3])
