@@ -28,6 +28,7 @@ from scipy import linalg, signal
 from scipy.interpolate import CubicSpline
 
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
+import fusionctl.sim.chain as chain
 import fusionctl.sim.stepping as stepping
 from fusionctl.sim.controller import CONTROL_RATE_HZ
 from fusionctl.sim.heldout import GearModel, structural_displacement
@@ -148,16 +149,17 @@ def link_loop_linear(model, data, q0: np.ndarray, drive: np.ndarray, K: np.ndarr
     a(q_k, v_k), then q from the new v. (q_l, v_l, a_l) on every step. The arithmetic around
     ABA is one compiled call per step (``fusionctl.sim.stepping``), q, v, tau updated in place."""
     n = len(drive)
-    ql, vl, al = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6))
-    q = np.array(q0, dtype=float)
-    v = np.zeros(6)
-    tau = np.empty(6)
+    out = np.empty((3, n, 6))
+    state = np.zeros((3, 6))                 # rows q, v, tau: updated in place by the compiled step
+    state[0] = q0
+    q, v, tau = state                        # views handed to ABA
     drive = np.ascontiguousarray(drive, dtype=float)
-    K, D = np.ascontiguousarray(K, dtype=float), np.ascontiguousarray(D, dtype=float)
-    stepping.linear_torque(0, drive, K, D, q, v, tau)
+    KD = np.ascontiguousarray(np.vstack([K, D]), dtype=float)
+    stepping.linear_torque(0, drive, KD, state)
     aba, step = pin.aba, stepping.linear_step
     for k in range(n):
-        step(k, aba(model, data, q, v, tau), h, drive, K, D, q, v, tau, ql, vl, al)
+        step(k, aba(model, data, q, v, tau), h, drive, KD, state, out)
+    ql, vl, al = out
     return ql, vl, al
 
 
@@ -167,20 +169,19 @@ def link_loop_gear(model, data, q0: np.ndarray, qo: np.ndarray, vo: np.ndarray, 
     torque = spring(d) + T_h z + D (v_o - v), a = ABA, then symplectic Euler; all but ABA in one
     compiled call. (q_l, v_l, a_l, torque) on every step."""
     n = len(qo)
-    q = np.array(q0, dtype=float)
-    v = np.zeros(6)
-    z = np.zeros(6)
-    qo, vo = np.ascontiguousarray(qo, dtype=float), np.ascontiguousarray(vo, dtype=float)
-    d_prev = qo[0] - q
+    drive = np.ascontiguousarray(np.stack([qo, vo]), dtype=float)   # q_o, v_o
+    state = np.zeros((5, 6))                 # rows q, v, z, d_prev, torque: updated in place
+    state[0] = q0
+    state[3] = drive[0, 0] - state[0]
+    q, v, torque = state[0], state[1], state[4]   # views handed to ABA
     P = np.ascontiguousarray(np.vstack([gear.K1, gear.K2, gear.K3, gear.T1, gear.T2, gear.d1, gear.d2,
                                         gear.hysteresis_torque, D]), dtype=float)
     out = np.empty((4, n, 6))
-    torque = np.empty(6)
     sigma = float(gear.hysteresis_sigma)
-    stepping.gear_torque(0, qo, vo, q, v, z, d_prev, P, sigma, torque)
+    stepping.gear_torque(0, drive, state, P, sigma)
     aba, step = pin.aba, stepping.gear_step
     for k in range(n):
-        step(k, aba(model, data, q, v, torque), h, qo, vo, q, v, z, d_prev, P, sigma, torque, out)
+        step(k, aba(model, data, q, v, torque), h, drive, state, P, sigma, out)
     ql, vl, al, tau = out
     return ql, vl, al, tau
 
@@ -240,49 +241,31 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     (RNEA of the true model at each instant); the IMU's orientation change (1e-5 rad, a
     1e-4 m/s^2 change of its gravity projection, below its noise) is not applied.
 
-    Cost: Pinocchio is called per sample (it has no batch API for these), so the loop reads
-    each frame once (a placement as one 4x4) and leaves the small products (R^T g, the joint
-    moments R f) to batched numpy afterwards, item layouts kept (``_batched_matvec``).
-
-    The structural model takes each sample's joint placements from the placement pass
-    (``pinocchio.rnea`` leaves ``data.oMi`` as it was, so they are read there, not after it)."""
+    Cost: Pinocchio has no batch API for these, and reading its results back one value at a
+    time cost about ten times its own computation: ``fusionctl.sim.chain`` computes the same
+    placements, frame velocities and accelerations and RNEA's joint forces for all samples in
+    one compiled call, bit for bit. The small products (R^T g, the joint moments R f) are
+    batched numpy, item layouts kept (``_batched_matvec``). The structural model takes each
+    sample's joint placements and joint forces at that sample's own state."""
     step = int(states.substeps // (DENSE_RATE_HZ / CONTROL_RATE_HZ))
     q, v, a = states.q_link[::step], states.qd_link[::step], states.qdd_link[::step]
-    model, data = true_kin.model, true_kin.data
+    model = true_kin.model
     f_tool, f_smr, f_imu = (true_kin.frame_id(f) for f in ("tool", "smr", "imu"))
     f_os = [true_kin.frame_id(name) for name in true_kin.optical_names]
     n_os = len(f_os)
-    n = len(q)
     structural = held_out is not None and any(
         x > 0 for x in (*held_out.tilt_stiffness_nm_rad, *held_out.link_bending_ei_nm2))
-    H_tool = np.empty((n, 4, 4))
-    smr = np.empty((n, 3))
-    H_os = np.empty((n_os, n, 4, 4))
-    osv = np.empty((n_os, n, 3))
-    R_imu = np.empty((n, 3, 3))
-    acc = np.empty((n, 3))
-    rate = np.empty((n, 3))
-    LOCAL, LWA = pin.ReferenceFrame.LOCAL, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-    fk, upd, vel, cacc = pin.forwardKinematics, pin.updateFramePlacement, pin.getFrameVelocity, \
-        pin.getFrameClassicalAcceleration
-    os_items = list(enumerate(f_os))
-    f_flange = true_kin.frame_id("flange")
-    H_joint = np.empty((n, 7, 4, 4)) if structural else None   # joints 1-6 and the flange, per sample
-    for k in range(n):
-        fk(model, data, q[k], v[k], a[k])
-        if structural:
-            Hk = H_joint[k]
-            for j, M in enumerate(data.oMi.tolist()[1:7]):
-                Hk[j] = M.homogeneous
-            Hk[6] = upd(model, data, f_flange).homogeneous
-        H_tool[k] = upd(model, data, f_tool).homogeneous
-        smr[k] = upd(model, data, f_smr).translation
-        for i, fid in os_items:
-            H_os[i, k] = upd(model, data, fid).homogeneous
-            osv[i, k] = vel(model, data, fid, LWA).linear
-        R_imu[k] = upd(model, data, f_imu).rotation
-        acc[k] = cacc(model, data, f_imu, LOCAL).linear
-        rate[k] = vel(model, data, f_imu, LOCAL).angular
+    # one compiled pass for all samples: Pinocchio's forwardKinematics(q, v, a) and frame
+    # getters, bit for bit (fusionctl.sim.chain), instead of reading each value back per sample
+    fk = chain.chain_kinematics(model, q, v, a, [true_kin.frame_id("flange"), f_tool, f_smr, f_imu, *f_os],
+                                forces=structural)
+    H_tool = np.ascontiguousarray(fk.frames[:, 1])
+    smr = np.ascontiguousarray(fk.frames[:, 2, :3, 3])
+    R_imu = np.ascontiguousarray(fk.frames[:, 3, :3, :3])
+    H_os = np.ascontiguousarray(np.swapaxes(fk.frames[:, 4:], 0, 1))
+    osv = np.ascontiguousarray(np.swapaxes(fk.lwa_linear[:, 4:], 0, 1))
+    acc = np.ascontiguousarray(fk.local_classical[:, 3])
+    rate = np.ascontiguousarray(fk.local_velocity[:, 3, 3:])
     # R^T g per sample (R^T of a column-major R is row-major)
     force = acc - _batched_matvec(np.swapaxes(R_imu, -1, -2), GRAVITY, fortran=False)
     tcp = H_tool[:, :3, 3].copy()
@@ -294,13 +277,8 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     if not structural:
         return DenseKinematics(t=t, tcp=tcp, smr=smr, os_velocity=osv, os_axis=osa, imu_force=force,
                                imu_rate=rate, tool_rot=np.ascontiguousarray(H_tool[:, :3, :3]))
-    f_joint = np.empty((n, 6, 3))
-    rnea = pin.rnea
-    for k in range(n):
-        rnea(model, data, q[k], v[k], a[k])   # data.f: the joint forces (local frames); oMi untouched
-        Fk = f_joint[k]
-        for j, f in enumerate(data.f.tolist()[1:7]):
-            Fk[j] = f.angular
+    H_joint = np.concatenate([fk.joints, fk.frames[:, :1]], axis=1)   # joints 1-6 and the flange
+    f_joint = np.ascontiguousarray(fk.joint_forces[:, :, 3:])   # RNEA's joint moments (local frames)
     rot = np.ascontiguousarray(H_tool[:, :3, :3])
     origins = np.ascontiguousarray(H_joint[:, :, :3, 3])
     axes = np.ascontiguousarray(H_joint[:, :6, :3, 2])
