@@ -205,7 +205,7 @@ class ClockProblem:
 # The residuals are a cubic spline of time with the nuisance refitted at every evaluation,
 # smooth at this scale; scipy's default relative steps (~1e-8 of x) would see the refit's noise.
 JACOBIAN_STEPS = (1e-3, 0.01)        # x units: ms, ppm
-TOLERANCE = 1e-12                     # least_squares' xtol, ftol and gtol: far below the fit's sigma (1e-15: 1.8x the CPU, same result to 1e-7 sigma)
+TOLERANCE = 1e-8                      # least_squares' xtol, ftol and gtol: far below the fit's sigma (1e-12: 1.3x the CPU, mapping errors vs the true clocks within 0.5 us; docs/timing.md)
 
 
 def _least_squares(fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
