@@ -84,6 +84,29 @@ def test_per_joint_predict_equals_the_dense_one(i_delta, i_bias, n, dt):
         assert P[i_delta + 4, i_delta + 4] == 1e-24 and np.count_nonzero(P[i_delta + 4]) == 1
 
 
+
+@pytest.mark.parametrize("bias", [False, True])
+@pytest.mark.parametrize("dt", [1e-4, 2.04e-3, 0.05])
+def test_rigid_block_predict_has_the_bits_of_the_row_and_column_passes(bias, dt):
+    """The rigid predict by 3x3 joint blocks does the row/column passes' operations in their
+    order: the same bits as the general (elastic) code, here with every joint rigid, whose
+    joint and bias entries are those of the rigid model (its deflections decoupled at 0)."""
+    el = _elastic_args(33)
+    el["c"] = np.zeros(6)
+    psd = RNG.uniform(10, 100, 6)
+    kept = np.r_[0:18, 30:33] if bias else np.r_[0:18]
+    P33 = _spd(33)
+    x33 = RNG.normal(size=33) * 0.1
+    P, x = P33[np.ix_(kept, kept)].copy(), x33[kept].copy()
+    scratch = lambda: (np.empty((3, 3)), np.empty((3, 3)), np.empty((2, 2)), np.empty((6, 2, 4)))
+    predict_jerk(x, P, dt, psd, -1, el["n0"], el["m0"], el["w2"], el["zeta"], el["c"], el["psd"],
+                 18 if bias else -1, 1e-6, *scratch())
+    predict_jerk(x33, P33, dt, psd, 18, el["n0"], el["m0"], el["w2"], el["zeta"], el["c"], el["psd"],
+                 30 if bias else -1, 1e-6, *scratch())
+    assert np.array_equal(P, P33[np.ix_(kept, kept)])
+    assert np.array_equal(x, x33[kept])
+
+
 def _workspaces(n):
     return (np.empty(n, np.int64), np.empty((6, n)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, n)),
             np.empty((6, n)), np.empty(6), np.empty(6))

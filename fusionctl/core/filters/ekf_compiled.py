@@ -262,6 +262,8 @@ def chain_frames(q, Rj, pj, Rw, pw, zw):
     Joint i: origin p_{i-1} + R_{i-1} pj_i, rotation R_{i-1} Rj_i Rz(q_i) (R_{-1} = I, p_{-1} = 0).
     """
     for i in range(N_JOINTS):
+        c_ = np.cos(q[i])   # once per joint: numba does not hoist them out of the loop over a
+        s_ = np.sin(q[i])
         for a in range(3):
             if i == 0:
                 pw[i, a] = pj[i, a]
@@ -277,8 +279,6 @@ def chain_frames(q, Rj, pj, Rw, pw, zw):
                 r0 = R[a, 0] * Rj[i, 0, 0] + R[a, 1] * Rj[i, 1, 0] + R[a, 2] * Rj[i, 2, 0]
                 r1 = R[a, 0] * Rj[i, 0, 1] + R[a, 1] * Rj[i, 1, 1] + R[a, 2] * Rj[i, 2, 1]
                 r2 = R[a, 0] * Rj[i, 0, 2] + R[a, 1] * Rj[i, 1, 2] + R[a, 2] * Rj[i, 2, 2]
-            c_ = np.cos(q[i])
-            s_ = np.sin(q[i])
             zw[i, a] = r2
             Rw[i, a, 0] = r0 * c_ + r1 * s_
             Rw[i, a, 1] = -r0 * s_ + r1 * c_
@@ -845,6 +845,81 @@ def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, 
     return 1
 
 
+@_compiled(inline=True)
+def _predict_rigid_blocks(P, t01, t02, t12, jerk_psd, Qu):
+    """P <- Phi P Phi^T + Q of the rigid constant-jerk model (Phi: T per joint, the identity on
+    further states), by 3x3 blocks of the joints (j, k), k <= j, in place.
+
+    The same floating-point operations, in the same order, as the rows-then-columns passes
+    of :func:`predict_jerk` (tested bit for bit): an entry (a, b) of the lower triangle is
+    row operations first, then columns, on the old P; in a block j > k the entries r < c lie
+    in the upper triangle, mirrored from the lower entry (b, a), i.e. columns first then
+    rows on this block. Rows >= 18 only get the column operations.
+    """
+    n = P.shape[0]
+    for j in range(N_JOINTS):
+        for k in range(j + 1):
+            b00 = P[j, k]
+            b01 = P[j, 6 + k]
+            b02 = P[j, 12 + k]
+            b10 = P[6 + j, k]
+            b11 = P[6 + j, 6 + k]
+            b12 = P[6 + j, 12 + k]
+            b20 = P[12 + j, k]
+            b21 = P[12 + j, 6 + k]
+            b22 = P[12 + j, 12 + k]
+            # rows first: R = T B
+            r00 = b00 + (t01 * b10 + t02 * b20)
+            r01 = b01 + (t01 * b11 + t02 * b21)
+            r02 = b02 + (t01 * b12 + t02 * b22)
+            r10 = b10 + t12 * b20
+            r11 = b11 + t12 * b21
+            r12 = b12 + t12 * b22
+            # then columns: R T^T, the entries r >= c
+            f00 = r00 + (t01 * r01 + t02 * r02)
+            f10 = r10 + (t01 * r11 + t02 * r12)
+            f20 = b20 + (t01 * b21 + t02 * b22)
+            f11 = r11 + t12 * r12
+            f21 = b21 + t12 * b22
+            if j == k:
+                psd = jerk_psd[j]
+                f00 += psd * Qu[0, 0]
+                f10 += psd * Qu[1, 0]
+                f20 += psd * Qu[2, 0]
+                f11 += psd * Qu[1, 1]
+                f21 += psd * Qu[2, 1]
+                f22 = b22 + psd * Qu[2, 2]
+                P[j, j] = f00
+                P[6 + j, j] = P[j, 6 + j] = f10
+                P[12 + j, j] = P[j, 12 + j] = f20
+                P[6 + j, 6 + j] = f11
+                P[12 + j, 6 + j] = P[6 + j, 12 + j] = f21
+                P[12 + j, 12 + j] = f22
+                continue
+            # the entries r < c: columns first (C = B T^T), then rows
+            c01 = b01 + t12 * b02
+            c11 = b11 + t12 * b12
+            c21 = b21 + t12 * b22
+            f01 = c01 + (t01 * c11 + t02 * c21)
+            f02 = b02 + (t01 * b12 + t02 * b22)
+            f12 = b12 + t12 * b22
+            P[j, k] = P[k, j] = f00
+            P[j, 6 + k] = P[6 + k, j] = f01
+            P[j, 12 + k] = P[12 + k, j] = f02
+            P[6 + j, k] = P[k, 6 + j] = f10
+            P[6 + j, 6 + k] = P[6 + k, 6 + j] = f11
+            P[6 + j, 12 + k] = P[12 + k, 6 + j] = f12
+            P[12 + j, k] = P[k, 12 + j] = f20
+            P[12 + j, 6 + k] = P[6 + k, 12 + j] = f21
+            P[12 + j, 12 + k] = P[12 + k, 12 + j] = b22
+    for i in range(18, n):           # further states: the column operations of their rows
+        for k in range(N_JOINTS):
+            p0 = P[i, k] + (t01 * P[i, 6 + k] + t02 * P[i, 12 + k])
+            p1 = P[i, 6 + k] + t12 * P[i, 12 + k]
+            P[i, k] = P[k, i] = p0
+            P[i, 6 + k] = P[6 + k, i] = p1
+
+
 @_compiled
 def predict_jerk(x, P, dt, jerk_psd, i_delta, el_n0, el_m0, el_w2, el_zeta, el_c, el_psd,
                  i_bias, bias_psd, T, Qu, A2, coef):
@@ -856,12 +931,22 @@ def predict_jerk(x, P, dt, jerk_psd, i_delta, el_n0, el_m0, el_w2, el_zeta, el_c
     operations on columns for the lower triangle, mirrored (Phi P Phi^T, no dense n x n
     product), plus Q
     (per joint 3x3 and 2x2 blocks). T, Qu (3,3), A2 (2,2), coef (6, 2, 4): scratch.
+    Rigid (i_delta < 0): the same operations per 3x3 block pair by :func:`_predict_rigid_blocks`.
     """
     n = x.shape[0]
     jerk_blocks_into(dt, T, Qu)
     t01 = T[0, 1]
     t02 = T[0, 2]
     t12 = T[1, 2]
+    if i_delta < 0:
+        for j in range(N_JOINTS):
+            x[j] = x[j] + t01 * x[6 + j] + t02 * x[12 + j]
+            x[6 + j] = x[6 + j] + t12 * x[12 + j]
+        _predict_rigid_blocks(P, t01, t02, t12, jerk_psd, Qu)
+        if i_bias >= 0:
+            for a in range(3):
+                P[i_bias + a, i_bias + a] += bias_psd * dt
+        return
     if i_delta >= 0:
         # per elastic joint, rows (delta_j, delta_d_j) of Phi: the 2x2 oscillator, the qdd
         # terms g_r (M0[j] . qdd) and the offset b: coef[j, r] = (A_r0, A_r1, g_r, b_r)
