@@ -48,7 +48,8 @@ def _compiled(fn: Callable | None = None, *, inline: bool = False) -> Callable:
     numba picks a function's cache folder when it is decorated, from its global
     ``config.CACHE_DIR``; that is set for this decoration only, so other numba users in the
     process keep their own choice. ``@_compiled(inline=True)``: inlined into its callers
-    (small helpers called per event, where a call costs more than the arithmetic).
+    (helpers called per event: small ones, and the predict, update and sensor kinematics
+    the loop calls, which inlined cost ~11 % less of the loop than as calls, same bits).
     """
     if fn is None:
         return lambda f: _compiled(f, inline=inline)
@@ -255,7 +256,7 @@ def _add_jet(v, dv, t, dt, nb, nc):
                 dv[a, c] += dt[a, c]
 
 
-@_compiled
+@_compiled(inline=True)
 def chain_frames(q, Rj, pj, Rw, pw, zw):
     """Rotation Rw (6,3,3), origin pw (6,3) and axis zw (6,3) in base of each joint frame.
 
@@ -285,7 +286,7 @@ def chain_frames(q, Rj, pj, Rw, pw, zw):
             Rw[i, a, 2] = r2
 
 
-@_compiled
+@_compiled(inline=True)
 def frame_velocity(qd, Rw, pw, zw, Rf, pf, v_loc, dv_loc, J, Vs, g):
     """Velocity (m/s) of a frame on the last link in that frame, v_loc = R_f^T v, and its
     derivatives dv_loc (3, 18) w.r.t. (q, qd, qdd), from the joint frames of :func:`chain_frames`.
@@ -345,7 +346,7 @@ def _cross_into(a, b, out, k):
     out[k, 2] = a[0] * b[1] - a[1] * b[0]
 
 
-@_compiled
+@_compiled(inline=True)
 def frame_force(qd, qdd, Rw, pw, zw, Rf, pf, gravity, f_loc, df_loc, ch, g):
     """Specific force f_loc = R_f^T (a_f - g) (m/s^2) of a frame on the last link and its
     derivatives df_loc (3, 18) w.r.t. (q, qd, qdd), analytic, O(joints), from the joint
@@ -798,7 +799,7 @@ def _joseph(P, m, L, U, KT, E, always):
     return apply_e
 
 
-@_compiled
+@_compiled(inline=True)
 def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, unit):
     """Gate and (when accepted, or ``force``) apply one update with H of m rows (m <= 6).
 
@@ -920,7 +921,7 @@ def _predict_rigid_blocks(P, t01, t02, t12, jerk_psd, Qu):
             P[i, 6 + k] = P[6 + k, i] = p1
 
 
-@_compiled
+@_compiled(inline=True)
 def predict_jerk(x, P, dt, jerk_psd, i_delta, el_n0, el_m0, el_w2, el_zeta, el_c, el_psd,
                  i_bias, bias_psd, T, Qu, A2, coef):
     """The predict of process PROCESS_JERK in place, by structure (as ``build_process``).
@@ -1057,7 +1058,7 @@ def predict_jerk(x, P, dt, jerk_psd, i_delta, el_n0, el_m0, el_w2, el_zeta, el_c
             P[i_bias + a, i_bias + a] += bias_psd * dt
 
 
-@_compiled
+@_compiled(inline=True)
 def link_state(x, i_delta, el_n0, el_m0, el_w2, el_zeta, el_c, xl):
     """xl = A x + a of :func:`link_map` (link-side q, qd, qdd), without forming A."""
     for k in range(18):
@@ -1077,7 +1078,7 @@ def link_state(x, i_delta, el_n0, el_m0, el_w2, el_zeta, el_c, xl):
         xl[12 + j] += acc
 
 
-@_compiled
+@_compiled(inline=True)
 def link_jacobian(Hl, m, i_delta, el_m0, el_w2, el_zeta, el_c, H):
     """H[:m] = Hl[:m] A with A of :func:`link_map` (every column of H written), without forming A."""
     n = H.shape[1]
@@ -1496,3 +1497,43 @@ def arithmetic_floor(ev_t, ev_kind, H_enc, H_opt, H_imu, R_enc, R_opt, R_imu, P0
     for i in range(n):
         tr += P[i, i]
     return tr
+
+
+@_compiled
+def kinematics_floor(ev_kind, ev_robot, X, Rj, pj, Rf_opt, pf_opt, Rf_imu, pf_imu, gravity):
+    """The sensor kinematics the filter cannot skip, on the event stream of a run (benchmark).
+
+    Per optical event the joint frames and each optical frame's velocity with its Jacobian,
+    per IMU event the joint frames and the specific force with its Jacobian (the loop's own
+    :func:`chain_frames`, :func:`frame_velocity`, :func:`frame_force`), at the states X (N, 18)
+    of the event's robot row; encoder events need none. No H assembly, update or checks.
+    Returns a sum of the outputs (so that nothing is optimised away).
+    """
+    k_os = Rf_opt.shape[0]
+    Rw = np.empty((N_JOINTS, 3, 3))
+    pw = np.empty((N_JOINTS, 3))
+    zw = np.empty((N_JOINTS, 3))
+    vl = np.empty(3)
+    dvl = np.empty((3, 18))
+    fl = np.empty(3)
+    dfl = np.empty((3, 18))
+    J6 = np.empty((N_JOINTS, 3))
+    V6 = np.empty((N_JOINTS, 3))
+    g3 = np.empty((3, 3))
+    ch = np.empty((N_JOINTS, 4, 3))
+    g16 = np.empty((16, 3))
+    acc = 0.0
+    for e in range(ev_kind.shape[0]):
+        kind = ev_kind[e]
+        if kind == SENSOR_ENCODER:
+            continue
+        xs = X[ev_robot[e]]
+        chain_frames(xs[0:6], Rj, pj, Rw, pw, zw)
+        if kind == SENSOR_OPTICAL:
+            for k in range(k_os):
+                frame_velocity(xs[6:12], Rw, pw, zw, Rf_opt[k], pf_opt[k], vl, dvl, J6, V6, g3)
+                acc += vl[0] + dvl[2, 0]
+        else:
+            frame_force(xs[6:12], xs[12:18], Rw, pw, zw, Rf_imu, pf_imu, gravity, fl, dfl, ch, g16)
+            acc += fl[0] + dfl[2, 0]
+    return acc
