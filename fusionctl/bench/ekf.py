@@ -6,7 +6,9 @@ data when the simulator is not available) in one process. The floor
 (``ekf_fast.floor_pass``) is the filter's bare matrix algebra on the same events: the
 constant-jerk predict by per-joint 3x3 blocks and an update of each sensor's size with a
 fixed H, as the minimal ``P - U^T U`` and with the Joseph form the back-end keeps; no
-Jacobians, gating, checks or stored trace. The compiled code is warmed up first (numba
+Jacobians, gating, checks or stored trace. The sensor kinematics the filter cannot skip
+(``ekf_fast.kinematics_pass``: each optical and IMU event's measurement function and
+Jacobian) are timed alone too: the Joseph floor plus them is what the loop can reach. The compiled code is warmed up first (numba
 compiles or loads its cache); then rounds (3, quick 2), each timing the fast back-end
 (``run_ekf``, and its compiled loop alone on the prepared problem), the floors (best of
 ``REPEATS`` each) and the reference once, alternating so that all see the same load of a shared
@@ -122,11 +124,13 @@ def run(quick: bool = False) -> dict:
     elastic = dataclasses.replace(settings, elastic=True, compliance=(4e-5,) * 3 + (2e-4,) * 3, imu_bias=True,
                                   jerk_psd=(10.0,) * 6)
     pb, pb_el = prepare(meas, kin, settings), prepare(meas, kin, elastic)
+    states = run_ekf(meas, kin, settings, "fast").x   # where the kinematics floor evaluates the sensors
     timed = {
         "fast": lambda: run_ekf(meas, kin, settings, "fast"),
         "loop": lambda: ekf_fast.run_fast(pb, kin, settings, keep_all=False),
         "floor": lambda: ekf_fast.floor_pass(pb, joseph=False),
         "floor_joseph": lambda: ekf_fast.floor_pass(pb, joseph=True),
+        "kinematics": lambda: ekf_fast.kinematics_pass(pb, kin, settings, states),
         "elastic_fast": lambda: run_ekf(meas, kin, elastic, "fast"),
         "elastic_loop": lambda: ekf_fast.run_fast(pb_el, kin, elastic, keep_all=False),
         "elastic_floor": lambda: ekf_fast.floor_pass(pb_el, joseph=False),
@@ -170,6 +174,13 @@ def run(quick: bool = False) -> dict:
             f"{model}loop_time_over_floor_per_round_min_max": spread(loop, floor),
             f"{model}loop_time_over_floor_joseph": round(best[loop] / best[f"{floor}_joseph"], 2),
             f"{model}fast_realtime_factor_500hz": round(duration / best[f"{model}fast"], 1)})
+    # what the loop cannot skip: the Joseph update the floor has and the sensors' kinematics
+    needed = best["floor_joseph"] + best["kinematics"]
+    out.update({
+        "kinematics_ms": round(best["kinematics"] * 1e3, 3),
+        "floor_joseph_plus_kinematics_over_floor": round(needed / best["floor"], 2),
+        "loop_time_over_floor_joseph_plus_kinematics": round(best["loop"] / needed, 2),
+        "python_around_loop_ms": round((best["fast"] - best["loop"]) * 1e3, 3)})
     out["max_tcp_difference_m"] = diff
     out["profile_us_per_event"] = profile
     out.update(_goals(best, eps, rounds))
@@ -186,7 +197,9 @@ def _goals(best: dict, eps: dict, rounds: list[dict]) -> dict:
 
     The floor is the bare algebra (``ekf_fast.floor_pass``) timed in the same rounds; the
     fast back-end keeps a Joseph update (exact for any gain: ``P - U^T U + E^T E``), whose
-    floor (``floor_joseph``) is the bare algebra with that update (see docs/ekf.md).
+    floor (``floor_joseph``) is the bare algebra with that update (see docs/ekf.md); it must
+    also evaluate the sensors (``kinematics``: ``ekf_fast.kinematics_pass``), so the floor
+    the loop can reach is at least their sum.
     """
     def met(ok: bool) -> str:
         return "met" if ok else "NOT met"
@@ -194,6 +207,7 @@ def _goals(best: dict, eps: dict, rounds: list[dict]) -> dict:
     e2e = best["fast"] / best["floor"]
     loop = best["loop"] / best["floor"]
     joseph = best["floor_joseph"] / best["floor"]
+    needed = (best["floor_joseph"] + best["kinematics"]) / best["floor"]
     per_round = [t["fast"] / t["floor"] for t in rounds]
     return {
         "fast_time_over_floor": round(e2e, 2),
@@ -204,7 +218,9 @@ def _goals(best: dict, eps: dict, rounds: list[dict]) -> dict:
         "goal_fast_within_floor": (f"end to end {e2e:.2f}x the floor of this run, the loop alone {loop:.2f}x "
                                    f"(goal <= {GOAL_TIME_OVER_FLOOR}): {met(e2e <= GOAL_TIME_OVER_FLOOR)}; "
                                    f"the Joseph update the back-end keeps is {joseph:.2f}x the floor by itself, "
-                                   f"the loop {best['loop'] / best['floor_joseph']:.2f}x that"),
+                                   f"the loop {best['loop'] / best['floor_joseph']:.2f}x that; the Joseph floor plus "
+                                   f"the sensor kinematics alone (no H assembly, gating, checks) {needed:.2f}x "
+                                   f"the floor"),
         "goal_elastic_events_per_s": (f"{eps['elastic_fast']} end to end (goal >= {GOAL_ELASTIC_EVENTS_PER_S}): "
                                       f"{met(eps['elastic_fast'] >= GOAL_ELASTIC_EVENTS_PER_S)}; same-run floor "
                                       f"{eps['elastic_floor']}"),
@@ -216,7 +232,8 @@ def _profile(meas: Measurements, kin: RobotKinematics, settings: EKFSettings) ->
 
     From the runs with the encoders alone and with one further sensor (the difference per
     added event); the gap to the floor per sensor is what that sensor's events add beyond
-    the bare algebra (the Jacobian, the gating, the checks).
+    the bare algebra (the Jacobian, the gating, the checks); ``kinematics`` is the sensor's
+    measurement function and Jacobian alone (``ekf_fast.kinematics_pass``).
     """
     variants = {"encoder": dataclasses.replace(settings, use_optical=False, use_imu=False),
                 "optical": dataclasses.replace(settings, use_imu=False),
@@ -225,9 +242,11 @@ def _profile(meas: Measurements, kin: RobotKinematics, settings: EKFSettings) ->
     for name, s in variants.items():
         pb = prepare(meas, kin, s)
         ekf_fast.run_fast(pb, kin, s, keep_all=False)
+        states = ekf_fast.run_fast(pb, kin, s, keep_all=False).x_robot
         t[name] = (_best(lambda pb=pb, s=s: ekf_fast.run_fast(pb, kin, s, keep_all=False), 5)[0],
                    _best(lambda pb=pb: ekf_fast.floor_pass(pb, joseph=False), 5)[0],
-                   _best(lambda pb=pb: ekf_fast.floor_pass(pb, joseph=True), 5)[0])
+                   _best(lambda pb=pb: ekf_fast.floor_pass(pb, joseph=True), 5)[0],
+                   _best(lambda pb=pb, s=s, x=states: ekf_fast.kinematics_pass(pb, kin, s, x), 5)[0])
         counts[name] = pb.ev_t.size
     out = {}
     for name in variants:
@@ -237,5 +256,5 @@ def _profile(meas: Measurements, kin: RobotKinematics, settings: EKFSettings) ->
             added = max(counts[name] - counts["encoder"], 1)
             per = [(x - x0) / added for x, x0 in zip(t[name], t["encoder"], strict=True)]
         out[name] = {"loop": round(per[0] * 1e6, 2), "floor": round(per[1] * 1e6, 2),
-                     "floor_joseph": round(per[2] * 1e6, 2)}
+                     "floor_joseph": round(per[2] * 1e6, 2), "kinematics": round(per[3] * 1e6, 2)}
     return out

@@ -15,13 +15,15 @@ import pytest
 from fusionctl.core.filters import ekf_fast
 from fusionctl.core.filters.ekf import EKFSettings, prepare, run_ekf, tcp_from_result
 from fusionctl.core.filters.ekf_compiled import (
+    SENSOR_IMU,
+    SENSOR_OPTICAL,
     _joseph,
     _update,
     build_process,
     chain_frames,
     chain_jets,
-    frame_kinematics,
     frame_force,
+    frame_kinematics,
     frame_outputs,
     frame_velocity,
     link_jacobian,
@@ -29,7 +31,7 @@ from fusionctl.core.filters.ekf_compiled import (
     link_state,
     predict_jerk,
 )
-from fusionctl.core.filters.ekf_models import Chain
+from fusionctl.core.filters.ekf_models import Chain, PinocchioSensors
 from fusionctl.core.filters.ekf_synthetic import synthetic_run
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.robots import load_robot, load_tool
@@ -282,6 +284,35 @@ def test_arithmetic_floor_is_a_filter_whose_two_update_forms_agree(kin):
         minimal, joseph = ekf_fast.floor_pass(pb, joseph=False), ekf_fast.floor_pass(pb, joseph=True)
         assert np.isfinite(minimal) and minimal > 0.0
         np.testing.assert_allclose(joseph, minimal, rtol=1e-9)
+
+
+
+def test_kinematics_floor_evaluates_each_sensor_event_as_pinocchio(kin):
+    """The benchmark's kinematics pass sums, per optical event, each sensor's local x velocity
+    and the derivative of its z velocity by q_0, per IMU event the x specific force and the
+    derivative of its z by q_0, at the event's robot-row state (here the encoder angles and
+    random rates): Pinocchio's values summed."""
+    meas, _ = synthetic_run(kin, duration_s=0.2, seed=6)
+    s = EKFSettings()
+    pb = prepare(meas, kin, s)
+    N = meas.q_encoder.shape[0]
+    states = np.hstack([meas.q_encoder, RNG.normal(0, 0.3, (N, 6)), RNG.normal(0, 1.0, (N, 6))])
+    sensors = PinocchioSensors(kin, s.optical_frames, s.imu_frame, optical_sign=1.0)
+    want, scale = 0.0, 0.0
+    for kind, row in zip(pb.ev_kind, pb.ev_robot, strict=True):
+        if kind == SENSOR_OPTICAL:
+            h, H = sensors.optical(states[row, :18])
+            terms = [*h[0::2], *H[1::2, 0]]
+        elif kind == SENSOR_IMU:
+            h, H = sensors.imu(states[row, :18])
+            terms = [h[0], H[2, 0]]
+        else:
+            continue
+        want += sum(terms)
+        scale += sum(abs(t) for t in terms)
+    assert (pb.ev_kind != 0).sum() > 100
+    got = ekf_fast.kinematics_pass(pb, kin, s, states)
+    assert abs(got - want) <= 1e-12 * scale
 
 
 def test_fast_filter_gives_the_same_bytes_for_the_same_input(kin):

@@ -24,6 +24,7 @@ from fusionctl.core.filters.ekf_compiled import (
     _filter,
     _rts,
     arithmetic_floor,
+    kinematics_floor,
 )
 from fusionctl.core.filters.ekf_models import Chain
 from fusionctl.core.filters.ekf_problem import (
@@ -57,12 +58,7 @@ def chain_of(kin: RobotKinematics) -> Chain:
 def run_fast(pb: Problem, kin: RobotKinematics, s: EKFSettings, keep_all: bool) -> Trace:
     """Run the compiled filter on a prepared problem; FilterDivergence on failure."""
     chain = chain_of(kin)
-    for f in (*s.optical_frames, s.imu_frame):
-        if f not in chain.frames:
-            raise ValueError(f"frame '{f}' is not on the last link of the robot model")
-    Rf_opt = np.ascontiguousarray([chain.frames[f][0] for f in s.optical_frames]).reshape(-1, 3, 3)
-    pf_opt = np.ascontiguousarray([chain.frames[f][1] for f in s.optical_frames]).reshape(-1, 3)
-    Rf_imu, pf_imu = chain.frames[s.imu_frame]
+    Rf_opt, pf_opt, Rf_imu, pf_imu = sensor_frames(kin, s)
     n, E, N = pb.n, pb.ev_t.size, pb.z_enc.shape[0]
     # without RTS only the robot rows' state and link-side covariance are kept: the (1, ...)
     # arrays are placeholders the compiled loop does not touch
@@ -76,8 +72,8 @@ def run_fast(pb: Problem, kin: RobotKinematics, s: EKFSettings, keep_all: bool) 
         np.ascontiguousarray(pb.z_imu), pb.R_enc, pb.R_opt, pb.R_imu, pb.gate, pb.x0, pb.P0,
         pb.process, pb.jerk_psd, pb.dyn_a0, pb.dyn_aq, pb.dyn_av, pb.dyn_Q, pb.layout.i_delta,
         pb.el_n0, pb.el_m0, pb.el_w2, pb.el_zeta, pb.el_c, pb.el_psd, pb.layout.i_bias, pb.bias_psd,
-        pb.max_rejections, chain.Rj, chain.pj, Rf_opt, pf_opt, np.ascontiguousarray(Rf_imu),
-        np.ascontiguousarray(pf_imu), chain.gravity, float(s.optical_sign), keep_all,
+        pb.max_rejections, chain.Rj, chain.pj, Rf_opt, pf_opt, Rf_imu, pf_imu, chain.gravity,
+        float(s.optical_sign), keep_all,
         trace.x_post, trace.P_post, trace.x_prior, trace.P_prior, trace.x_robot, trace.P_robot,
         trace.P_link, trace.nis, trace.accepted)
     if status == LOST:
@@ -127,4 +123,24 @@ def floor_pass(pb: Problem, joseph: bool) -> float:
                             pb.jerk_psd, joseph, x_out)
 
 
-__all__ = ["FilterDivergence", "floor_pass", "rts_fast", "run_fast"]
+def sensor_frames(kin: RobotKinematics, s: EKFSettings) -> tuple[np.ndarray, ...]:
+    """(Rf_opt (k, 3, 3), pf_opt (k, 3), Rf_imu, pf_imu) of the settings' frames on the last link."""
+    chain = chain_of(kin)
+    for f in (*s.optical_frames, s.imu_frame):
+        if f not in chain.frames:
+            raise ValueError(f"frame '{f}' is not on the last link of the robot model")
+    Rf_opt = np.ascontiguousarray([chain.frames[f][0] for f in s.optical_frames]).reshape(-1, 3, 3)
+    pf_opt = np.ascontiguousarray([chain.frames[f][1] for f in s.optical_frames]).reshape(-1, 3)
+    Rf_imu, pf_imu = chain.frames[s.imu_frame]
+    return Rf_opt, pf_opt, np.ascontiguousarray(Rf_imu), np.ascontiguousarray(pf_imu)
+
+
+def kinematics_pass(pb: Problem, kin: RobotKinematics, s: EKFSettings, x_robot: np.ndarray) -> float:
+    """One pass of ``ekf_compiled.kinematics_floor`` over the problem's events (for the benchmark):
+    the optical and IMU measurement functions and Jacobians at the states x_robot (N, >= 18)."""
+    chain = chain_of(kin)
+    return kinematics_floor(pb.ev_kind, pb.ev_robot, np.ascontiguousarray(x_robot[:, :18]), chain.Rj, chain.pj,
+                            *sensor_frames(kin, s), chain.gravity)
+
+
+__all__ = ["FilterDivergence", "floor_pass", "kinematics_pass", "rts_fast", "run_fast", "sensor_frames"]
