@@ -241,7 +241,9 @@ def prepare(meas: Measurements, kin: RobotKinematics, s: EKFSettings) -> Problem
     dyn_aq = np.zeros((Nd, N_JOINTS, N_JOINTS))
     dyn_av = np.zeros((Nd, N_JOINTS, N_JOINTS))
     dyn_Q = np.zeros((Nd, N_JOINTS, N_JOINTS))
-    model, data = kin.model, kin.model.createData()
+    model = kin.model
+    # Pinocchio's workspace only for the models that evaluate the dynamics per row (~20 us)
+    data = model.createData() if process == PROCESS_DYNAMICS or layout.elastic else None
     if process == PROCESS_DYNAMICS:
         if meas.tau is None:
             raise ValueError("process 'dynamics' needs joint torques")
