@@ -2,11 +2,12 @@
 
 Same model and formulas as the filterpy reference in ``fusionctl.core.filters.ekf``
 (predict ``x = Phi x + b``, ``P = Phi P Phi^T + Q``; Joseph-form update, symmetrised),
-but with no Python per event: the sensor kinematics are ``ekf_compiled.frame_kinematics``
-(forward-mode derivatives of the same chain Pinocchio builds), matrices are
-preallocated, products skip the transition's structural zeros, and positive
+but with no Python per event: the sensor kinematics are ``ekf_compiled.frame_velocity`` and
+``frame_force`` (geometric and analytic Jacobians of the same chain Pinocchio builds),
+matrices are preallocated, products skip the transition's structural zeros, and positive
 definiteness is checked with an in-place Cholesky. The compiled code is
-``fusionctl.core.filters.ekf_compiled``; this module prepares its arguments.
+``fusionctl.core.filters.ekf_compiled``; this module prepares its arguments, and the
+benchmark's passes (``floor_pass``, ``kinematics_pass``).
 """
 
 from __future__ import annotations
