@@ -48,7 +48,8 @@ def _compiled(fn: Callable | None = None, *, inline: bool = False) -> Callable:
     numba picks a function's cache folder when it is decorated, from its global
     ``config.CACHE_DIR``; that is set for this decoration only, so other numba users in the
     process keep their own choice. ``@_compiled(inline=True)``: inlined into its callers
-    (small helpers called per event, where a call costs more than the arithmetic).
+    (helpers called per event: small ones, and the predict, update and sensor kinematics
+    the loop calls, which inlined cost ~11 % less of the loop than as calls, same bits).
     """
     if fn is None:
         return lambda f: _compiled(f, inline=inline)
@@ -255,13 +256,15 @@ def _add_jet(v, dv, t, dt, nb, nc):
                 dv[a, c] += dt[a, c]
 
 
-@_compiled
+@_compiled(inline=True)
 def chain_frames(q, Rj, pj, Rw, pw, zw):
     """Rotation Rw (6,3,3), origin pw (6,3) and axis zw (6,3) in base of each joint frame.
 
     Joint i: origin p_{i-1} + R_{i-1} pj_i, rotation R_{i-1} Rj_i Rz(q_i) (R_{-1} = I, p_{-1} = 0).
     """
     for i in range(N_JOINTS):
+        c_ = np.cos(q[i])   # once per joint: numba does not hoist them out of the loop over a
+        s_ = np.sin(q[i])
         for a in range(3):
             if i == 0:
                 pw[i, a] = pj[i, a]
@@ -277,15 +280,13 @@ def chain_frames(q, Rj, pj, Rw, pw, zw):
                 r0 = R[a, 0] * Rj[i, 0, 0] + R[a, 1] * Rj[i, 1, 0] + R[a, 2] * Rj[i, 2, 0]
                 r1 = R[a, 0] * Rj[i, 0, 1] + R[a, 1] * Rj[i, 1, 1] + R[a, 2] * Rj[i, 2, 1]
                 r2 = R[a, 0] * Rj[i, 0, 2] + R[a, 1] * Rj[i, 1, 2] + R[a, 2] * Rj[i, 2, 2]
-            c_ = np.cos(q[i])
-            s_ = np.sin(q[i])
             zw[i, a] = r2
             Rw[i, a, 0] = r0 * c_ + r1 * s_
             Rw[i, a, 1] = -r0 * s_ + r1 * c_
             Rw[i, a, 2] = r2
 
 
-@_compiled
+@_compiled(inline=True)
 def frame_velocity(qd, Rw, pw, zw, Rf, pf, v_loc, dv_loc, J, Vs, g):
     """Velocity (m/s) of a frame on the last link in that frame, v_loc = R_f^T v, and its
     derivatives dv_loc (3, 18) w.r.t. (q, qd, qdd), from the joint frames of :func:`chain_frames`.
@@ -345,7 +346,7 @@ def _cross_into(a, b, out, k):
     out[k, 2] = a[0] * b[1] - a[1] * b[0]
 
 
-@_compiled
+@_compiled(inline=True)
 def frame_force(qd, qdd, Rw, pw, zw, Rf, pf, gravity, f_loc, df_loc, ch, g):
     """Specific force f_loc = R_f^T (a_f - g) (m/s^2) of a frame on the last link and its
     derivatives df_loc (3, 18) w.r.t. (q, qd, qdd), analytic, O(joints), from the joint
@@ -798,7 +799,7 @@ def _joseph(P, m, L, U, KT, E, always):
     return apply_e
 
 
-@_compiled
+@_compiled(inline=True)
 def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, unit):
     """Gate and (when accepted, or ``force``) apply one update with H of m rows (m <= 6).
 
@@ -845,7 +846,82 @@ def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, 
     return 1
 
 
-@_compiled
+@_compiled(inline=True)
+def _predict_rigid_blocks(P, t01, t02, t12, jerk_psd, Qu):
+    """P <- Phi P Phi^T + Q of the rigid constant-jerk model (Phi: T per joint, the identity on
+    further states), by 3x3 blocks of the joints (j, k), k <= j, in place.
+
+    The same floating-point operations, in the same order, as the rows-then-columns passes
+    of :func:`predict_jerk` (tested bit for bit): an entry (a, b) of the lower triangle is
+    row operations first, then columns, on the old P; in a block j > k the entries r < c lie
+    in the upper triangle, mirrored from the lower entry (b, a), i.e. columns first then
+    rows on this block. Rows >= 18 only get the column operations.
+    """
+    n = P.shape[0]
+    for j in range(N_JOINTS):
+        for k in range(j + 1):
+            b00 = P[j, k]
+            b01 = P[j, 6 + k]
+            b02 = P[j, 12 + k]
+            b10 = P[6 + j, k]
+            b11 = P[6 + j, 6 + k]
+            b12 = P[6 + j, 12 + k]
+            b20 = P[12 + j, k]
+            b21 = P[12 + j, 6 + k]
+            b22 = P[12 + j, 12 + k]
+            # rows first: R = T B
+            r00 = b00 + (t01 * b10 + t02 * b20)
+            r01 = b01 + (t01 * b11 + t02 * b21)
+            r02 = b02 + (t01 * b12 + t02 * b22)
+            r10 = b10 + t12 * b20
+            r11 = b11 + t12 * b21
+            r12 = b12 + t12 * b22
+            # then columns: R T^T, the entries r >= c
+            f00 = r00 + (t01 * r01 + t02 * r02)
+            f10 = r10 + (t01 * r11 + t02 * r12)
+            f20 = b20 + (t01 * b21 + t02 * b22)
+            f11 = r11 + t12 * r12
+            f21 = b21 + t12 * b22
+            if j == k:
+                psd = jerk_psd[j]
+                f00 += psd * Qu[0, 0]
+                f10 += psd * Qu[1, 0]
+                f20 += psd * Qu[2, 0]
+                f11 += psd * Qu[1, 1]
+                f21 += psd * Qu[2, 1]
+                f22 = b22 + psd * Qu[2, 2]
+                P[j, j] = f00
+                P[6 + j, j] = P[j, 6 + j] = f10
+                P[12 + j, j] = P[j, 12 + j] = f20
+                P[6 + j, 6 + j] = f11
+                P[12 + j, 6 + j] = P[6 + j, 12 + j] = f21
+                P[12 + j, 12 + j] = f22
+                continue
+            # the entries r < c: columns first (C = B T^T), then rows
+            c01 = b01 + t12 * b02
+            c11 = b11 + t12 * b12
+            c21 = b21 + t12 * b22
+            f01 = c01 + (t01 * c11 + t02 * c21)
+            f02 = b02 + (t01 * b12 + t02 * b22)
+            f12 = b12 + t12 * b22
+            P[j, k] = P[k, j] = f00
+            P[j, 6 + k] = P[6 + k, j] = f01
+            P[j, 12 + k] = P[12 + k, j] = f02
+            P[6 + j, k] = P[k, 6 + j] = f10
+            P[6 + j, 6 + k] = P[6 + k, 6 + j] = f11
+            P[6 + j, 12 + k] = P[12 + k, 6 + j] = f12
+            P[12 + j, k] = P[k, 12 + j] = f20
+            P[12 + j, 6 + k] = P[6 + k, 12 + j] = f21
+            P[12 + j, 12 + k] = P[12 + k, 12 + j] = b22
+    for i in range(18, n):           # further states: the column operations of their rows
+        for k in range(N_JOINTS):
+            p0 = P[i, k] + (t01 * P[i, 6 + k] + t02 * P[i, 12 + k])
+            p1 = P[i, 6 + k] + t12 * P[i, 12 + k]
+            P[i, k] = P[k, i] = p0
+            P[i, 6 + k] = P[6 + k, i] = p1
+
+
+@_compiled(inline=True)
 def predict_jerk(x, P, dt, jerk_psd, i_delta, el_n0, el_m0, el_w2, el_zeta, el_c, el_psd,
                  i_bias, bias_psd, T, Qu, A2, coef):
     """The predict of process PROCESS_JERK in place, by structure (as ``build_process``).
@@ -856,12 +932,22 @@ def predict_jerk(x, P, dt, jerk_psd, i_delta, el_n0, el_m0, el_w2, el_zeta, el_c
     operations on columns for the lower triangle, mirrored (Phi P Phi^T, no dense n x n
     product), plus Q
     (per joint 3x3 and 2x2 blocks). T, Qu (3,3), A2 (2,2), coef (6, 2, 4): scratch.
+    Rigid (i_delta < 0): the same operations per 3x3 block pair by :func:`_predict_rigid_blocks`.
     """
     n = x.shape[0]
     jerk_blocks_into(dt, T, Qu)
     t01 = T[0, 1]
     t02 = T[0, 2]
     t12 = T[1, 2]
+    if i_delta < 0:
+        for j in range(N_JOINTS):
+            x[j] = x[j] + t01 * x[6 + j] + t02 * x[12 + j]
+            x[6 + j] = x[6 + j] + t12 * x[12 + j]
+        _predict_rigid_blocks(P, t01, t02, t12, jerk_psd, Qu)
+        if i_bias >= 0:
+            for a in range(3):
+                P[i_bias + a, i_bias + a] += bias_psd * dt
+        return
     if i_delta >= 0:
         # per elastic joint, rows (delta_j, delta_d_j) of Phi: the 2x2 oscillator, the qdd
         # terms g_r (M0[j] . qdd) and the offset b: coef[j, r] = (A_r0, A_r1, g_r, b_r)
@@ -972,7 +1058,7 @@ def predict_jerk(x, P, dt, jerk_psd, i_delta, el_n0, el_m0, el_w2, el_zeta, el_c
             P[i_bias + a, i_bias + a] += bias_psd * dt
 
 
-@_compiled
+@_compiled(inline=True)
 def link_state(x, i_delta, el_n0, el_m0, el_w2, el_zeta, el_c, xl):
     """xl = A x + a of :func:`link_map` (link-side q, qd, qdd), without forming A."""
     for k in range(18):
@@ -992,7 +1078,7 @@ def link_state(x, i_delta, el_n0, el_m0, el_w2, el_zeta, el_c, xl):
         xl[12 + j] += acc
 
 
-@_compiled
+@_compiled(inline=True)
 def link_jacobian(Hl, m, i_delta, el_m0, el_w2, el_zeta, el_c, H):
     """H[:m] = Hl[:m] A with A of :func:`link_map` (every column of H written), without forming A."""
     n = H.shape[1]
@@ -1411,3 +1497,43 @@ def arithmetic_floor(ev_t, ev_kind, H_enc, H_opt, H_imu, R_enc, R_opt, R_imu, P0
     for i in range(n):
         tr += P[i, i]
     return tr
+
+
+@_compiled
+def kinematics_floor(ev_kind, ev_robot, X, Rj, pj, Rf_opt, pf_opt, Rf_imu, pf_imu, gravity):
+    """The sensor kinematics the filter cannot skip, on the event stream of a run (benchmark).
+
+    Per optical event the joint frames and each optical frame's velocity with its Jacobian,
+    per IMU event the joint frames and the specific force with its Jacobian (the loop's own
+    :func:`chain_frames`, :func:`frame_velocity`, :func:`frame_force`), at the states X (N, 18)
+    of the event's robot row; encoder events need none. No H assembly, update or checks.
+    Returns a sum of the outputs (so that nothing is optimised away).
+    """
+    k_os = Rf_opt.shape[0]
+    Rw = np.empty((N_JOINTS, 3, 3))
+    pw = np.empty((N_JOINTS, 3))
+    zw = np.empty((N_JOINTS, 3))
+    vl = np.empty(3)
+    dvl = np.empty((3, 18))
+    fl = np.empty(3)
+    dfl = np.empty((3, 18))
+    J6 = np.empty((N_JOINTS, 3))
+    V6 = np.empty((N_JOINTS, 3))
+    g3 = np.empty((3, 3))
+    ch = np.empty((N_JOINTS, 4, 3))
+    g16 = np.empty((16, 3))
+    acc = 0.0
+    for e in range(ev_kind.shape[0]):
+        kind = ev_kind[e]
+        if kind == SENSOR_ENCODER:
+            continue
+        xs = X[ev_robot[e]]
+        chain_frames(xs[0:6], Rj, pj, Rw, pw, zw)
+        if kind == SENSOR_OPTICAL:
+            for k in range(k_os):
+                frame_velocity(xs[6:12], Rw, pw, zw, Rf_opt[k], pf_opt[k], vl, dvl, J6, V6, g3)
+                acc += vl[0] + dvl[2, 0]
+        else:
+            frame_force(xs[6:12], xs[12:18], Rw, pw, zw, Rf_imu, pf_imu, gravity, fl, dfl, ch, g16)
+            acc += fl[0] + dfl[2, 0]
+    return acc
