@@ -204,6 +204,7 @@ def test_an_absurd_finite_estimate_is_refused_before_it_is_scored(run_a, fake_pl
     assert not (run_a / "estimates" / "absurd.parquet").exists()
 
 
+@pytest.mark.slow        # spawns worker processes (each imports fusionctl)
 def test_failures_are_contained_and_summarised(run_a, fake_plugins, tmp_path):
     missing = tmp_path / "b"
     make_run(missing, duration_s=0.1)

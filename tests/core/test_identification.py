@@ -136,6 +136,7 @@ def test_too_few_poses_are_refused(world):
 
 # --- the stage and the command ------------------------------------------------------------------
 
+@pytest.mark.slow        # two synthetic runs (24 poses), calibrate --validate, then fk on the file
 def test_calibrate_command_writes_a_file_the_estimators_use(tmp_path):
     import sys
     from pathlib import Path

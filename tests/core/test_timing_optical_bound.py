@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
+from tests.support.slow import slow_setup
 from scipy.interpolate import CubicSpline
 
 from fusionctl.core.clock_bounds import (
@@ -160,6 +161,7 @@ def _errors(est, clock, t_dev):
 
 
 @pytest.fixture(scope="module", params=list(PATHS))
+@slow_setup
 def study(request, tmp_path_factory):
     path, feed, seed = PATHS[request.param]
     root = tmp_path_factory.mktemp(f"optical-{request.param}")

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from tests.support.slow import slow_setup
 from click.testing import CliRunner
 
 from fusionctl.cli import cli
@@ -121,6 +122,7 @@ class TruthGuard:
 
 
 @pytest.fixture(scope="module")
+@slow_setup
 def sim_runs(tmp_path_factory) -> dict[str, Path]:
     """A calibration run (12 poses: calibrate refuses fewer than 10) and a triangle, simulated
     and ingested, with matched physics."""

@@ -10,6 +10,7 @@ import json
 import tomllib
 
 import pytest
+from tests.support.slow import slow_setup
 from click.testing import CliRunner
 
 from fusionctl.cli import cli
@@ -46,6 +47,7 @@ def _campaign(root, realism: str) -> dict:
 
 
 @pytest.fixture(scope="module")
+@slow_setup
 def worlds(tmp_path_factory):
     root = tmp_path_factory.mktemp("worlds")
     return {r: _campaign(root, r) for r in ("matched", "held-out")}
