@@ -199,10 +199,14 @@ def test_format_override_and_bad_format(tmp_path):
     assert res.exit_code == 2 and "DEVICE=FORMAT" in res.stderr
 
 
-def test_several_runs_one_failing(tmp_path):
+@pytest.mark.parametrize("jobs", [
+    "1",
+    pytest.param("2", marks=pytest.mark.slow),      # spawns worker processes (each imports fusionctl)
+])
+def test_several_runs_one_failing(tmp_path, jobs):
     good = make_run(tmp_path / "good", {"robot": RTDE})
     bad = make_run(tmp_path / "bad", {"robot": HERE / "bad_inputs" / "rtde_backwards.csv"})
-    res = ingest(str(bad), str(good))
+    res = ingest(str(bad), str(good), "--jobs", jobs)
     assert res.exit_code == 1
     assert f"failed: {bad}" in res.stderr and "line 7" in res.stderr and "1 of 2 runs failed" in res.stderr
     assert (good / "timing.json").is_file() and not (bad / "streams").exists()

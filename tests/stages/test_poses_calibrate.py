@@ -37,7 +37,7 @@ def _check_nominal(stats, series, expected_mm):
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("pose-runs")
     out = {s: pose_run(root, s) for s in "AB"}
-    _ok(CliRunner().invoke(cli, ["ingest", str(out["A"]), str(out["B"])]))
+    _ok(CliRunner().invoke(cli, ["ingest", str(out["A"]), str(out["B"]), "--jobs", "1"]))   # in-process: no worker start-up
     return out
 
 
