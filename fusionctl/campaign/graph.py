@@ -56,6 +56,10 @@ class NodeState:
     traceback: str | None = None
     elapsed_s: float = 0.0
     result: Any = None
+    started_at: float | None = None   # wall clock (time.time) in the worker, computed or failed stages
+    ended_at: float | None = None
+    cpu_s: float = 0.0
+    worker: int | None = None          # the worker's process id
 
 
 class GraphError(Exception):
@@ -133,11 +137,12 @@ def run_graph(nodes: Iterable[Node], executor: Executor, *, version: str, force:
         for fut in done:
             node = running.pop(fut)
             res: TaskResult = executor.result(fut, tasks.pop(node.id))
+            timing = {"elapsed_s": res.elapsed_s, "cpu_s": res.cpu_s, "worker": res.worker or None,
+                      "started_at": res.started_at or None, "ended_at": res.ended_at or None}
             if res.status == "computed":
-                finish(node, status="computed", elapsed_s=res.elapsed_s, result=res.result)
+                finish(node, status="computed", result=res.result, **timing)
             else:
-                finish(node, status="failed", key=None, error=res.error, traceback=res.traceback,
-                       elapsed_s=res.elapsed_s)
+                finish(node, status="failed", key=None, error=res.error, traceback=res.traceback, **timing)
     return state
 
 

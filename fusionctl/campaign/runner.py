@@ -98,7 +98,7 @@ def run_campaign(pipeline: str | Path | Pipeline, root: str | Path, *, jobs: int
             live: dict[str, NodeState] = {}
 
             def summary_now() -> Summary:
-                return build_summary(pipe, root, plan, live, runs, t0, exe.name)
+                return build_summary(pipe, root, plan, live, runs, t0, exe.name, exe.capacity)
 
             def write_summary_before_report(ok_deps):
                 # The campaign report reads campaign-summary.json: write it when every run is done.
@@ -128,7 +128,7 @@ def run_campaign(pipeline: str | Path | Pipeline, root: str | Path, *, jobs: int
             on_idle = (lambda: emit(progress, CAMPAIGN, "tick")) if progress is not None else None
             states = run_graph(plan, exe, version=cache.code_version(), force=force, on_change=on_change,
                                on_idle=on_idle)
-            summary = build_summary(pipe, root, plan, states, runs, t0, exe.name)
+            summary = build_summary(pipe, root, plan, states, runs, t0, exe.name, exe.capacity)
             write_summary(root, summary)
             return summary
     finally:

@@ -21,6 +21,7 @@ from fusionctl.campaign.graph import OK, Node, NodeState
 from fusionctl.campaign.pipeline import Pipeline
 from fusionctl.campaign.plan import CAMPAIGN, node_id
 from fusionctl.campaign.root import SUMMARY
+from fusionctl.campaign.timeline import timeline
 from fusionctl.io.atomic import write_text
 from fusionctl.jsonsafe import json_safe
 
@@ -41,6 +42,7 @@ class Summary:
     report: str | None = None
     executor: str = "local"
     tracebacks: dict[str, str] = field(default_factory=dict)   # node id -> traceback (not in the JSON)
+    timeline: dict[str, Any] | None = None      # fusionctl.campaign.timeline.timeline of this invocation
 
     @property
     def ok(self) -> bool:
@@ -61,7 +63,7 @@ class Summary:
                 "stage_seconds": self.stage_seconds(), "disk": disk_usage(self.root, self.runs),
                 "computed_stages": self.computed_stages, "skipped_stages": self.skipped_stages,
                 "blocked_stages": self.blocked_stages, "report": self.report, "executor": self.executor,
-                "fusionctl_version": __version__}
+                "timeline": self.timeline, "fusionctl_version": __version__}
 
 
 # What a run folder holds before ingest: raw/, run.toml and, simulated, truth/ (older runs: truth.parquet).
@@ -97,9 +99,11 @@ def disk_usage(root: Path, runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
 
 
 def build_summary(pipe: Pipeline, root: Path, nodes: list[Node], states: dict[str, NodeState],
-                  runs: list[RunPlan], t0: float, executor: str) -> Summary:
+                  runs: list[RunPlan], t0: float, executor: str, workers: int | None = None) -> Summary:
     """The Summary of ``nodes`` in ``states`` (a node without a state is left out); ``t0`` the
-    campaign's start (``time.perf_counter``)."""
+    campaign's start (``time.perf_counter``); ``workers``: the executor's capacity (for the timeline)."""
+    elapsed = time.perf_counter() - t0
+    started_at = time.time() - elapsed
     run_doc: dict[str, dict[str, Any]] = {}
     for r in runs:
         run_doc[r.name] = {"status": "ok", "dir": str(r.dir), "reference": r.reference, "error": None,
@@ -119,6 +123,9 @@ def build_summary(pipe: Pipeline, root: Path, nodes: list[Node], states: dict[st
         if status in counts:
             counts[status] += 1
         entry = {"status": status, "elapsed_s": round(st.elapsed_s, 3)}
+        if st.started_at is not None and st.ended_at is not None:
+            entry.update(start_s=round(st.started_at - started_at, 3), end_s=round(st.ended_at - started_at, 3),
+                         cpu_s=round(st.cpu_s, 3), worker=st.worker)
         if st.error:
             entry["error"] = st.error
         if n.run is None:
@@ -145,10 +152,12 @@ def build_summary(pipe: Pipeline, root: Path, nodes: list[Node], states: dict[st
     rep = states.get(node_id(CAMPAIGN, "campaign-report"))
     if rep is not None and rep.status in OK:
         report = str(root / "report" / "index.html")
+    line = timeline([n for n in nodes if n.id in states], states, workers=workers or 1, started_at=started_at,
+                    wall_s=elapsed)
     return Summary(pipeline=pipe.name, root=root, runs=run_doc, campaign=camp, failed=failed,
-                   elapsed_s=time.perf_counter() - t0, computed_stages=counts["computed"],
+                   elapsed_s=elapsed, computed_stages=counts["computed"],
                    skipped_stages=counts["skipped"], blocked_stages=counts["blocked"], report=report,
-                   executor=executor, tracebacks=tbs)
+                   executor=executor, tracebacks=tbs, timeline=line)
 
 
 def write_summary(root: Path, summary: Summary) -> Path:

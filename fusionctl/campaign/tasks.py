@@ -72,11 +72,23 @@ class TaskResult:
     error_type: str | None = None
     traceback: str | None = None
     outputs: dict[str, list[int]] = field(default_factory=dict)
+    started_at: float = 0.0      # wall clock (time.time, s since the epoch) in the worker
+    ended_at: float = 0.0
+    cpu_s: float = 0.0           # CPU seconds of the worker process (time.process_time) in the stage
+    worker: int = 0              # the worker's process id (its host's, on Dask)
 
 
 def execute(task: Task) -> TaskResult:
     """Run one stage and record it; never raises for a failure of the stage itself."""
-    t0 = time.perf_counter()
+    res = _execute(task)
+    res.ended_at = time.time()
+    res.started_at = res.ended_at - res.elapsed_s
+    res.worker = os.getpid()
+    return res
+
+
+def _execute(task: Task) -> TaskResult:
+    t0, cpu0 = time.perf_counter(), time.process_time()
     base = Path(task.base)
     mpath = cache.manifest_path(base, task.stage)
     # An older manifest must not outlive outputs this run is about to replace.
@@ -95,7 +107,7 @@ def execute(task: Task) -> TaskResult:
                                    config_hash=task.config_hash, inputs=task.inputs, base=base,
                                    outputs=outputs, result=_jsonable(result))
         return TaskResult(task.id, "computed", time.perf_counter() - t0, result=doc["result"],
-                          outputs=doc["outputs"])
+                          outputs=doc["outputs"], cpu_s=time.process_time() - cpu0)
     except Exception as exc:  # noqa: BLE001 - contained: reported in the summary, others go on
         for rel in task.remove_on_failure:
             p = base / rel
@@ -110,7 +122,8 @@ def execute(task: Task) -> TaskResult:
         else:  # a bug or an unexpected library error: say what it was
             message = f"{type(exc).__name__}: {exc}"
         return TaskResult(task.id, "failed", time.perf_counter() - t0, error=message,
-                          error_type=type(exc).__name__, traceback=traceback.format_exc())
+                          error_type=type(exc).__name__, traceback=traceback.format_exc(),
+                          cpu_s=time.process_time() - cpu0)
 
 
 def _jsonable(obj: Any) -> Any:
