@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import fnmatch
 from collections.abc import Callable
+from graphlib import TopologicalSorter
 from pathlib import Path
 from typing import Any
 
@@ -65,7 +66,7 @@ def _reference_runs(pipe: Pipeline, runs: list[RunPlan]) -> list[RunPlan]:
 
 
 def plan_graph(pipe: Pipeline, root: Path, runs: list[RunPlan], stages: StageFunctions) -> list[Node]:
-    """The nodes of the campaign in priority order: simulations, reference runs, scored runs, report."""
+    """The nodes of the campaign in priority order (``critical_path_first``)."""
     refs = _reference_runs(pipe, runs)
     for r in refs:
         r.reference = True
@@ -103,8 +104,8 @@ def plan_graph(pipe: Pipeline, root: Path, runs: list[RunPlan], stages: StageFun
                             "rates": list(pipe.ingest.rates)},
                     extra_inputs=raw_inputs, outputs=("streams", "aligned", "timing.json"))
 
-    # The list order is the priority among ready stages: the reference runs' chain first (it
-    # gates every calibrated estimator and the registration), then run by run, depth first.
+    # Built run by run; critical_path_first below turns this into the priority order (and
+    # keeps it as the tie-break).
     for r in refs:
         if r.simulated:
             nodes.append(simulate_node(pipe, root, r, stages))
@@ -210,7 +211,49 @@ def plan_graph(pipe: Pipeline, root: Path, runs: list[RunPlan], stages: StageFun
         nodes.append(Node(id=node_id(CAMPAIGN, "campaign-report"), stage="campaign-report", base=root,
                           func=stages.report_campaign, config={}, deps=tuple(last), soft=frozenset(last),
                           kwargs={"root": str(root)}, outputs=("report",)))
-    return nodes
+    return critical_path_first(nodes)
+
+
+# Rough seconds of one stage of each kind on one core (the paper campaign, docs/campaign.md
+# "Schedule"). They only order the stages that are ready at the same time; no output depends on them.
+STAGE_COST_S = {"simulate": 3.0, "ingest": 2.5, "calibrate": 4.0, "registration": 1.0, "estimate": 0.5,
+                "evaluate": 0.8, "report": 3.6, "campaign-report": 5.0}
+GATES = ("calibrate", "registration")    # campaign fits that gate stages of every scored run
+
+
+def stage_cost(node: Node) -> float:
+    """``STAGE_COST_S`` of ``node``'s kind (every ``estimate-<label>`` as "estimate"; unknown: 1 s)."""
+    kind = "estimate" if node.stage.startswith("estimate-") else node.stage
+    return STAGE_COST_S.get(kind, 1.0)
+
+
+def critical_path_first(nodes: list[Node]) -> list[Node]:
+    """``nodes`` in list-scheduling priority order (a topological order).
+
+    First the chain to the campaign's fits (calibrate, registration) and the fits themselves:
+    they gate the calibrated estimators and the scoring of every run, so they run while the
+    other worker simulates and processes what needs no fit. Then the rest by longest
+    remaining path: a stage's cost plus the costliest chain of stages that wait for it
+    (``stage_cost``), so work that unlocks more work goes first (every simulation before the
+    ingests, the ingests before the estimators, ...). Ties keep the order of ``nodes``.
+    """
+    by_id = {n.id: n for n in nodes}
+    children: dict[str, list[str]] = {n.id: [] for n in nodes}
+    for n in nodes:
+        for d in n.deps:
+            children[d].append(n.id)
+    remaining: dict[str, float] = {}
+    for nid in reversed(list(TopologicalSorter({n.id: n.deps for n in nodes}).static_order())):
+        remaining[nid] = stage_cost(by_id[nid]) + max((remaining[c] for c in children[nid]), default=0.0)
+    gating: set[str] = set()
+    todo = [n.id for n in nodes if n.stage in GATES and n.run is None]
+    while todo:
+        nid = todo.pop()
+        if nid not in gating:
+            gating.add(nid)
+            todo.extend(by_id[nid].deps)
+    index = {n.id: i for i, n in enumerate(nodes)}
+    return sorted(nodes, key=lambda n: (n.id not in gating, -remaining[n.id], index[n.id]))
 
 
 def _file_input(path: Path) -> Callable[[], dict[str, str]]:
@@ -228,4 +271,5 @@ def _run_calibration_input(r: RunPlan) -> Callable[[], dict[str, str]]:
     return inputs
 
 
-__all__ = ["CAMPAIGN", "node_id", "plan_graph", "simulate_node"]
+__all__ = ["CAMPAIGN", "GATES", "STAGE_COST_S", "critical_path_first", "node_id", "plan_graph", "simulate_node",
+           "stage_cost"]
