@@ -65,8 +65,11 @@ def _reference_runs(pipe: Pipeline, runs: list[RunPlan]) -> list[RunPlan]:
     return [r for r in runs if r.path == "calibration"]
 
 
-def plan_graph(pipe: Pipeline, root: Path, runs: list[RunPlan], stages: StageFunctions) -> list[Node]:
-    """The nodes of the campaign in priority order (``critical_path_first``)."""
+def plan_graph(pipe: Pipeline, root: Path, runs: list[RunPlan], stages: StageFunctions, *,
+               prioritise: bool = True) -> list[Node]:
+    """The nodes of the campaign in priority order (``critical_path_first``); ``prioritise``
+    False: in the order they are built (the reference runs' chain, then run by run, depth
+    first: the order before critical-path-first, the benchmark's baseline)."""
     refs = _reference_runs(pipe, runs)
     for r in refs:
         r.reference = True
@@ -211,7 +214,7 @@ def plan_graph(pipe: Pipeline, root: Path, runs: list[RunPlan], stages: StageFun
         nodes.append(Node(id=node_id(CAMPAIGN, "campaign-report"), stage="campaign-report", base=root,
                           func=stages.report_campaign, config={}, deps=tuple(last), soft=frozenset(last),
                           kwargs={"root": str(root)}, outputs=("report",)))
-    return critical_path_first(nodes)
+    return critical_path_first(nodes) if prioritise else nodes
 
 
 # Rough seconds of one stage of each kind on one core (the paper campaign, docs/campaign.md

@@ -164,9 +164,21 @@ def write_summary(root: Path, summary: Summary) -> Path:
     """``<root>/campaign-summary.json`` (read by the campaign report)."""
     path = root / SUMMARY
     doc = summary.to_json()
-    doc["evidence"] = stage_functions.evidence(root)
+    doc["evidence"] = _evidence(root, path, summary)
     write_text(path, json.dumps(json_safe(doc), indent=1, sort_keys=True) + "\n")
     return path
+
+
+def _evidence(root: Path, path: Path, summary: Summary) -> dict[str, Any] | None:
+    """The campaign's evidence (``stages.evidence``). When this invocation ran no stage, every
+    output is the one the last summary's evidence was computed from: that is kept, as
+    computing it imports the report stack (most of a no-change rerun's time through the CLI)."""
+    if summary.computed_stages == 0 and not summary.failed:
+        with contextlib.suppress(OSError, ValueError):
+            old = json.loads(path.read_text(encoding="utf-8"))
+            if isinstance(old, dict) and "evidence" in old and old.get("fusionctl_version") == __version__:
+                return old["evidence"]
+    return stage_functions.evidence(root)
 
 
 __all__ = ["RUN_INPUTS", "Summary", "build_summary", "disk_usage", "write_summary"]

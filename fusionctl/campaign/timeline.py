@@ -80,6 +80,7 @@ def timeline(nodes: Iterable[_Node], states: Mapping[str, Any], *, workers: int,
     idle.sort(key=lambda g: -g["seconds"])
     return {
         "workers": workers,
+        "worker_processes": len({wk for _, _, wk, _ in spans}),   # more than workers: a pool was replaced
         "wall_s": round(wall_s, 2),
         "work_s": round(work, 2),
         "cpu_s": round(cpu, 2),
@@ -95,4 +96,33 @@ def timeline(nodes: Iterable[_Node], states: Mapping[str, Any], *, workers: int,
     }
 
 
-__all__ = ["critical_path", "timeline"]
+def list_schedule(nodes: Iterable[_Node], seconds: Mapping[str, float], workers: int) -> float:
+    """The wall time (s) of running ``nodes`` on ``workers`` workers when every free worker takes
+    the first ready node in the list order (the graph runner's rule) and node ``id`` takes
+    ``seconds[id]`` (missing: 0). A what-if for comparing priority orders on measured stage times."""
+    nodes = list(nodes)
+    workers = max(1, workers)
+    index = {n.id: i for i, n in enumerate(nodes)}
+    waiting = {n.id: set(n.deps) for n in nodes}
+    children: dict[str, list[str]] = {n.id: [] for n in nodes}
+    for n in nodes:
+        for d in n.deps:
+            children[d].append(n.id)
+    ready = sorted((nid for nid, deps in waiting.items() if not deps), key=index.__getitem__)
+    running: list[tuple[float, int, str]] = []        # (end, position, id)
+    now = 0.0
+    while ready or running:
+        while ready and len(running) < workers:
+            nid = ready.pop(0)
+            running.append((now + float(seconds.get(nid, 0.0)), index[nid], nid))
+        running.sort()
+        now, _, nid = running.pop(0)
+        for c in children[nid]:
+            waiting[c].discard(nid)
+            if not waiting[c]:
+                ready.append(c)
+        ready.sort(key=index.__getitem__)
+    return now
+
+
+__all__ = ["critical_path", "list_schedule", "timeline"]

@@ -7,6 +7,7 @@ Expectations are worked out by hand on small graphs (the critical path, the seco
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -122,3 +123,28 @@ def test_campaign_summary_holds_the_timeline_of_the_stages_it_ran(tmp_path, monk
     # nothing changed: nothing ran, an empty timeline
     again = run_campaign(pipe, tmp_path / "root", stages=h.fake_stages(), jobs=2).to_json()["timeline"]
     assert again["work_s"] == 0 and again["critical_path"] == [] and again["idle_gaps"] == []
+
+
+def test_a_rerun_that_runs_nothing_keeps_the_evidence_without_recomputing_it(tmp_path, monkeypatch):
+    import fusionctl.campaign.summary as summary_module
+
+    monkeypatch.setenv("FUSIONCTL_TEST_LOG", str(tmp_path / "calls.log"))
+    calls = []
+
+    def evidence(root):
+        calls.append(root)
+        return {"computed": len(calls)}
+
+    monkeypatch.setattr(summary_module.stage_functions, "evidence", evidence)
+    pipe = load_pipeline(h.write_pipeline(tmp_path, reps=2), check_estimators=False)
+    root = tmp_path / "root"
+    run_campaign(pipe, root, stages=h.fake_stages(), jobs=1)
+    first = json.loads((root / "campaign-summary.json").read_text())["evidence"]
+    n = len(calls)
+    assert n >= 1 and first == {"computed": n}
+    again = run_campaign(pipe, root, stages=h.fake_stages(), jobs=1)
+    assert again.computed_stages == 0 and len(calls) == n          # not recomputed
+    assert json.loads((root / "campaign-summary.json").read_text())["evidence"] == first
+    (root / "triangle_f150_r01" / "evaluation" / "metrics.json").unlink()   # an output lost: recomputed
+    run_campaign(pipe, root, stages=h.fake_stages(), jobs=1)
+    assert len(calls) > n
