@@ -11,6 +11,8 @@ Figures (measured in this run, in a temporary folder, each point in a fresh proc
                          (the baseline: what reading it alone costs) in the same run
   *_growth_exponent      log(cost ratio) / log(size ratio) between the two largest points:
                          1 = linear, below 1 = better (fixed costs), above 1 = worse
+  linear_or_better       every growth exponent of time and memory at most 1.1 (linear, with
+                         a tenth for noise)
 Full: campaign 1x/4x/16x of 1 run, recordings 1x/10x/60x of 6 s. ``quick`` (a smoke run
 for 2 busy cores): campaign 1x/2x/4x with rpd and fk only, recordings 1x/10x/60x of 2 s.
 """
@@ -68,6 +70,13 @@ print(json.dumps({{"wall_s": wall, "stage_s": sum(s.stage_seconds().values()), "
 """
 
 
+CAMPAIGN_FACTORS = (1, 4, 16)          # times the base campaign's runs
+QUICK_CAMPAIGN_FACTORS = (1, 2, 4)
+RECORDING_FACTORS = (1, 10, 60)        # times the base recording's length
+RECORDING_BASE_S = {False: 6.0, True: 2.0}   # by quick
+LINEAR_TOLERANCE = 1.1
+
+
 def _exponent(sizes: list[float], costs: list[float]) -> float | None:
     """Growth exponent between the two largest points (1 = linear)."""
     (s0, c0), (s1, c1) = list(zip(sizes, costs))[-2:]
@@ -120,10 +129,18 @@ def recording_scale(tmp: Path, base_s: float, factors: tuple[int, ...]) -> dict:
     return out
 
 
+def linear_or_better(figures: dict) -> bool | None:
+    """True when every time and memory growth exponent in ``figures`` is at most
+    ``LINEAR_TOLERANCE`` (None: none could be computed); the baselines' exponents do not count."""
+    exps = [v for k, v in figures.items() if k.endswith("_growth_exponent") and v is not None]
+    return all(v <= LINEAR_TOLERANCE for v in exps) if exps else None
+
+
 def run(quick: bool = False) -> dict:
     with tempfile.TemporaryDirectory(prefix="fusionctl-bench-scale-") as tmp:
         tmp = Path(tmp)
-        figures = campaign_scale(tmp, (1, 2, 4) if quick else (1, 4, 16), fusion=not quick)
-        figures.update(recording_scale(tmp, 2.0 if quick else 6.0, (1, 10, 60)))
+        figures = campaign_scale(tmp, QUICK_CAMPAIGN_FACTORS if quick else CAMPAIGN_FACTORS, fusion=not quick)
+        figures.update(recording_scale(tmp, RECORDING_BASE_S[quick], RECORDING_FACTORS))
         figures["process_start_s (baseline)"] = round(_child("pass")[0], 3)
+        figures["linear_or_better"] = linear_or_better(figures)
         return figures
