@@ -13,6 +13,14 @@ Figures (seconds, measured in this run, in a temporary folder):
   rerun_cli_s            the same through the `fusionctl` command (process start included)
   machine_speedup_2proc  baseline: 2 processes over 1 on fixed CPU work, measured around the
                          jobs runs (what --jobs 2 can gain at all on this machine right now)
+  timeline_first_jobs2   the first run's timeline (campaign-summary.json "timeline"): critical
+                         path (longest dependency chain of stage seconds) and its stages, work
+                         (stage seconds summed), floor = max(critical path, work / 2),
+                         utilisation = work / (2 x wall), seconds with 0/1/2 stages running,
+                         the longest idle gaps of the workers
+  schedule_what_if_s     the first run's stage seconds replayed on 2 workers by the graph
+                         runner's rule (list scheduling) in the critical-path-first order and,
+                         the baseline, in the plan order used before (depth first, run by run)
 ``quick`` uses the demo pipeline (3 runs) instead of the paper's 25.
 """
 
@@ -24,8 +32,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from fusionctl.campaign.discover import discover_runs, simulated_runs
 from fusionctl.campaign.pipeline import load_pipeline
+from fusionctl.campaign.plan import CAMPAIGN, node_id, plan_graph
 from fusionctl.campaign.runner import run_campaign
+from fusionctl.campaign.tasks import default_stages
+from fusionctl.campaign.timeline import critical_path, list_schedule
 
 
 def _busy(n: int) -> int:
@@ -70,12 +82,45 @@ def _shares(stage_seconds: dict[str, float]) -> dict[str, float]:
     return {k: round(100 * v / total, 1) for k, v in sorted(grouped.items(), key=lambda kv: -kv[1])}
 
 
+def timeline_figures(timeline: dict | None) -> dict:
+    """The headline of a summary's timeline: chain as "run/stage seconds", the 3 longest idle gaps."""
+    if not timeline:
+        return {}
+    out = {k: timeline[k] for k in ("wall_s", "work_s", "cpu_s", "critical_path_s", "floor_s", "utilisation",
+                                    "seconds_with_n_running", "idle_gap_s", "first_stage_start_s",
+                                    "last_stage_end_s", "worker_processes")}
+    out["critical_path"] = " -> ".join(f"{nid} {sec:g}" for nid, sec in timeline["critical_path"])
+    out["longest_idle_gaps"] = [f"{g['seconds']:g} s from {g['from_s']:g} s before {g['before']}"
+                                for g in timeline["idle_gaps"][:3]]
+    return out
+
+
+def schedule_what_if(pipe_file: Path, root: Path, summary, workers: int = 2) -> dict:
+    """``summary``'s stage seconds replayed on ``workers`` by list scheduling, in the
+    critical-path-first order and in the plan order before it (the baseline); seconds."""
+    pipe = load_pipeline(pipe_file, check_estimators=False, check_simulate=False)
+    runs = simulated_runs(pipe, root) if pipe.simulate is not None else discover_runs(pipe, root)
+    seconds = {node_id(run, stage): float(e.get("elapsed_s") or 0.0)
+               for run, doc in summary.runs.items() for stage, e in doc["stages"].items()}
+    seconds.update({node_id(CAMPAIGN, stage): float(e.get("elapsed_s") or 0.0)
+                    for stage, e in summary.campaign.items()})
+    ordered = plan_graph(pipe, root, runs, default_stages())
+    before = plan_graph(pipe, root, runs, default_stages(), prioritise=False)
+    work = sum(seconds.values())
+    cp, _ = critical_path(ordered, seconds)
+    return {"critical_path_first_s": round(list_schedule(ordered, seconds, workers), 2),
+            "plan_order_before_s (baseline)": round(list_schedule(before, seconds, workers), 2),
+            "critical_path_s": round(cp, 2), f"work_over_{workers}_s": round(work / workers, 2),
+            "floor_s": round(max(cp, work / workers), 2)}
+
+
 def run(quick: bool = False) -> dict:
     name = "demo" if quick else "walderich2024"
     pipe = load_pipeline(name).file     # by path, as the CLI does (validation cached in the root)
     with tempfile.TemporaryDirectory(prefix="fusionctl-bench-campaign-") as tmp:
         root = Path(tmp) / name
         first_s, first = _timed(pipe, root, jobs=2)
+        what_if = schedule_what_if(pipe, root, first)
         rerun_s, rerun = _timed(pipe, root, jobs=2)
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-c", "from fusionctl.cli import main; main()", "campaign",
@@ -94,12 +139,15 @@ def run(quick: bool = False) -> dict:
             "stages": first.computed_stages + first.skipped_stages + first.blocked_stages + len(first.failed),
             "failed_stages": len(first.failed),
             "first_run_jobs2_s": round(first_s, 2),
+            "timeline_first_jobs2": timeline_figures(first.timeline),
+            "schedule_what_if_s (first run's stage seconds, 2 workers)": what_if,
             "stage_seconds_jobs1": j1.stage_seconds(),
             "stage_share_percent_jobs1": shares,
             "report_share_percent_jobs1": shares.get("report", 0.0),
             "target_report_share_percent": 20.0,
             "processing_jobs1_s": round(j1_s, 2),
             "processing_jobs2_s": round(j2_s, 2),
+            "timeline_processing_jobs2": timeline_figures(j2.timeline),
             "speedup_jobs2": round(j1_s / j2_s, 2) if j2_s > 0 else None,
             "machine_speedup_2proc": round(capacity, 2),
             "stage_seconds_sum_jobs1": round(sum(j1.stage_seconds().values()), 1),
