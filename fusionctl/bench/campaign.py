@@ -86,7 +86,8 @@ def timeline_figures(timeline: dict | None) -> dict:
     """The headline of a summary's timeline: chain as "run/stage seconds", the 3 longest idle gaps."""
     if not timeline:
         return {}
-    out = {k: timeline[k] for k in ("wall_s", "work_s", "cpu_s", "critical_path_s", "floor_s", "utilisation",
+    out = {k: timeline[k] for k in ("wall_s", "work_s", "cpu_s", "critical_path_s", "floor_s",
+                                    "critical_path_cpu_s", "floor_cpu_s", "utilisation",
                                     "seconds_with_n_running", "idle_gap_s", "first_stage_start_s",
                                     "last_stage_end_s", "worker_processes")}
     out["critical_path"] = " -> ".join(f"{nid} {sec:g}" for nid, sec in timeline["critical_path"])
@@ -96,22 +97,23 @@ def timeline_figures(timeline: dict | None) -> dict:
 
 
 def schedule_what_if(pipe_file: Path, root: Path, summary, workers: int = 2) -> dict:
-    """``summary``'s stage seconds replayed on ``workers`` by list scheduling, in the
-    critical-path-first order and in the plan order before it (the baseline); seconds."""
+    """``summary``'s stage seconds (wall, and CPU: ``_cpu``) replayed on ``workers`` by list
+    scheduling, in the critical-path-first order and in the plan order before it (the baseline)."""
     pipe = load_pipeline(pipe_file, check_estimators=False, check_simulate=False)
     runs = simulated_runs(pipe, root) if pipe.simulate is not None else discover_runs(pipe, root)
-    seconds = {node_id(run, stage): float(e.get("elapsed_s") or 0.0)
-               for run, doc in summary.runs.items() for stage, e in doc["stages"].items()}
-    seconds.update({node_id(CAMPAIGN, stage): float(e.get("elapsed_s") or 0.0)
-                    for stage, e in summary.campaign.items()})
     ordered = plan_graph(pipe, root, runs, default_stages())
     before = plan_graph(pipe, root, runs, default_stages(), prioritise=False)
-    work = sum(seconds.values())
-    cp, _ = critical_path(ordered, seconds)
-    return {"critical_path_first_s": round(list_schedule(ordered, seconds, workers), 2),
-            "plan_order_before_s (baseline)": round(list_schedule(before, seconds, workers), 2),
-            "critical_path_s": round(cp, 2), f"work_over_{workers}_s": round(work / workers, 2),
-            "floor_s": round(max(cp, work / workers), 2)}
+    out = {}
+    for field, tag in (("elapsed_s", ""), ("cpu_s", "_cpu")):
+        seconds = {node_id(run, stage): float(e.get(field) or 0.0)
+                   for run, doc in summary.runs.items() for stage, e in doc["stages"].items()}
+        seconds.update({node_id(CAMPAIGN, stage): float(e.get(field) or 0.0) for stage, e in summary.campaign.items()})
+        work = sum(seconds.values())
+        cp, _ = critical_path(ordered, seconds)
+        out.update({f"critical_path_first{tag}_s": round(list_schedule(ordered, seconds, workers), 2),
+                    f"plan_order_before{tag}_s (baseline)": round(list_schedule(before, seconds, workers), 2),
+                    f"floor{tag}_s": round(max(cp, work / workers), 2)})
+    return out
 
 
 def run(quick: bool = False) -> dict:

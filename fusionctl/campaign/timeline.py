@@ -5,6 +5,8 @@ From the start/end wall clock each worker records per stage (``tasks.TaskResult`
 - the **critical path**: the longest chain of dependent stages, summed stage seconds (no
   schedule on any number of workers finishes sooner);
 - **work**: the stage seconds summed, and the **floor** ``max(critical path, work / workers)``;
+  both also in CPU seconds (``*_cpu_s``), which stretch less than wall seconds when other
+  processes share the cores;
 - **utilisation**: work / (workers x wall), and the seconds during which 0, 1, 2, ... stages ran;
 - **idle gaps**: per worker, the waits between its stages (and before its first), longest first.
 
@@ -59,6 +61,7 @@ def timeline(nodes: Iterable[_Node], states: Mapping[str, Any], *, workers: int,
     spans.sort()
     seconds = {n.id: states[n.id].elapsed_s for n in nodes if n.id in states and states[n.id].started_at}
     cp_s, chain = critical_path(nodes, seconds)
+    cpu_cp_s, _ = critical_path(nodes, {nid: states[nid].cpu_s for nid in seconds})
     work = sum(e - s for s, e, _, _ in spans)
     cpu = sum(states[nid].cpu_s for _, _, _, nid in spans)
     events = sorted([(s, 1) for s, _, _, _ in spans] + [(e, -1) for _, e, _, _ in spans])
@@ -87,6 +90,9 @@ def timeline(nodes: Iterable[_Node], states: Mapping[str, Any], *, workers: int,
         "critical_path_s": round(cp_s, 2),
         "critical_path": [[nid, round(seconds.get(nid, 0.0), 2)] for nid in chain if seconds.get(nid)],
         "floor_s": round(max(cp_s, work / max(workers, 1)), 2),
+        # the same in CPU seconds: what free cores would take at best (wall seconds stretch under load)
+        "critical_path_cpu_s": round(cpu_cp_s, 2),
+        "floor_cpu_s": round(max(cpu_cp_s, cpu / max(workers, 1)), 2),
         "utilisation": round(work / (workers * wall_s), 3) if wall_s > 0 and workers else None,
         "seconds_with_n_running": {str(k): round(v, 2) for k, v in sorted(levels.items())},
         "first_stage_start_s": round(spans[0][0], 2) if spans else None,

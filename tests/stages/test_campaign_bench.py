@@ -45,6 +45,7 @@ def test_scale_measures_the_sizes_it_names(monkeypatch, quick, campaign, base_s)
 
 def test_timeline_figures_name_the_chain_and_the_gaps():
     line = {"wall_s": 10.0, "work_s": 9.0, "cpu_s": 8.0, "critical_path_s": 7.0, "floor_s": 7.0,
+            "critical_path_cpu_s": 6.0, "floor_cpu_s": 6.0,
             "utilisation": 0.45, "seconds_with_n_running": {"0": 3.0}, "idle_gap_s": 3.0,
             "first_stage_start_s": 0.0, "last_stage_end_s": 9.0, "worker_processes": 2,
             "critical_path": [["r/a", 4.0], ["r/c", 3.0]],

@@ -52,6 +52,7 @@ def test_timeline_work_utilisation_levels_and_gaps():
     assert t["work_s"] == 9.0 and t["cpu_s"] == 8.5
     assert t["critical_path_s"] == 7.0 and t["critical_path"] == [["a", 4.0], ["c", 3.0]]
     assert t["floor_s"] == 7.0                                  # max(7, 9 / 2)
+    assert t["critical_path_cpu_s"] == 6.5 and t["floor_cpu_s"] == 6.5   # a-c: 3.5 + 3 > 8.5 / 2
     assert t["utilisation"] == pytest.approx(9 / 20, abs=1e-3)
     # 0 running: 4-6 and 9-10 (3 s); 1 running: 0-1, 3-4, 6-9 (5 s); 2 running: 1-3 (2 s)
     assert t["seconds_with_n_running"] == {"0": 3.0, "1": 5.0, "2": 2.0}
