@@ -31,7 +31,6 @@ from fusionctl.campaign.tasks import StageFunctions, default_stages
 from fusionctl.config import config_hash
 from fusionctl.errors import FusionError
 from fusionctl.io.atomic import RUN_LOCK, clean_temporaries, dir_lock, write_text
-from fusionctl.jsonsafe import json_safe
 from fusionctl.progress import Progress, emit
 from fusionctl.rundir import read_run_toml
 
@@ -100,9 +99,15 @@ def run_campaign(pipeline: str | Path | Pipeline, root: str | Path, *, jobs: int
             def summary_now() -> Summary:
                 return build_summary(pipe, root, plan, live, runs, t0, exe.name, exe.capacity)
 
+            before_report: dict = {}
+
             def write_summary_before_report(ok_deps):
                 # The campaign report reads campaign-summary.json: write it when every run is done.
-                write_summary(root, summary_now())
+                path = write_summary(root, summary_now())
+                # Every other stage has finished (all are upstream of the report): the evidence
+                # the final summary would compute again is this one.
+                with contextlib.suppress(OSError, ValueError):
+                    before_report["evidence"] = json.loads(path.read_text(encoding="utf-8")).get("evidence")
                 return {}
 
             def summary_inputs():
@@ -129,7 +134,7 @@ def run_campaign(pipeline: str | Path | Pipeline, root: str | Path, *, jobs: int
             states = run_graph(plan, exe, version=cache.code_version(), force=force, on_change=on_change,
                                on_idle=on_idle)
             summary = build_summary(pipe, root, plan, states, runs, t0, exe.name, exe.capacity)
-            write_summary(root, summary)
+            write_summary(root, summary, before_report.get("evidence"))
             return summary
     finally:
         exe.close()
@@ -171,6 +176,8 @@ def run_sweep(pipe: Pipeline, root: Path, *, t0: float, **kw) -> Summary:
             setattr(merged, attr, getattr(merged, attr) + getattr(s, attr))
     doc = {"name": pipe.name, "pipeline": str(pipe.file), "fusionctl_version": __version__,
            "matrix": pipe.sweep.matrix, "parameters": [p.key for p in pipe.sweep.parameters], "points": points}
+    from fusionctl.jsonsafe import json_safe    # numpy: not on the way of a campaign without a sweep
+
     write_text(root / SWEEP, json.dumps(json_safe(doc), indent=1, sort_keys=True) + "\n")
     if pipe.report.campaign:
         try:

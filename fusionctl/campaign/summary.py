@@ -23,7 +23,6 @@ from fusionctl.campaign.plan import CAMPAIGN, node_id
 from fusionctl.campaign.root import SUMMARY
 from fusionctl.campaign.timeline import timeline
 from fusionctl.io.atomic import write_text
-from fusionctl.jsonsafe import json_safe
 
 
 @dataclass
@@ -160,12 +159,19 @@ def build_summary(pipe: Pipeline, root: Path, nodes: list[Node], states: dict[st
                    executor=executor, tracebacks=tbs, timeline=line)
 
 
-def write_summary(root: Path, summary: Summary) -> Path:
-    """``<root>/campaign-summary.json`` (read by the campaign report)."""
+def write_summary(root: Path, summary: Summary, evidence: dict[str, Any] | None = None) -> Path:
+    """``<root>/campaign-summary.json`` (read by the campaign report); ``evidence``: the
+    campaign's evidence when the caller has it (else it is computed or kept, ``_evidence``)."""
     path = root / SUMMARY
     doc = summary.to_json()
-    doc["evidence"] = _evidence(root, path, summary)
-    write_text(path, json.dumps(json_safe(doc), indent=1, sort_keys=True) + "\n")
+    doc["evidence"] = evidence if evidence is not None else _evidence(root, path, summary)
+    try:       # plain values but a fresh evidence's numpy numbers: json_safe (numpy) only then
+        text = json.dumps(doc, indent=1, sort_keys=True, allow_nan=False)
+    except (TypeError, ValueError):
+        from fusionctl.jsonsafe import json_safe
+
+        text = json.dumps(json_safe(doc), indent=1, sort_keys=True)
+    write_text(path, text + "\n")
     return path
 
 

@@ -142,10 +142,27 @@ def test_a_rerun_that_runs_nothing_keeps_the_evidence_without_recomputing_it(tmp
     run_campaign(pipe, root, stages=h.fake_stages(), jobs=1)
     first = json.loads((root / "campaign-summary.json").read_text())["evidence"]
     n = len(calls)
-    assert n >= 1 and first == {"computed": n}
+    # once, for the summary the campaign report reads; the final summary keeps it (every stage
+    # but the report had finished, and the report changes no run's metrics)
+    assert n == 1 and first == {"computed": 1}
     again = run_campaign(pipe, root, stages=h.fake_stages(), jobs=1)
     assert again.computed_stages == 0 and len(calls) == n          # not recomputed
     assert json.loads((root / "campaign-summary.json").read_text())["evidence"] == first
     (root / "triangle_f150_r01" / "evaluation" / "metrics.json").unlink()   # an output lost: recomputed
     run_campaign(pipe, root, stages=h.fake_stages(), jobs=1)
     assert len(calls) > n
+
+
+def test_the_campaign_command_imports_no_numpy_before_a_stage_runs():
+    """What a no-change rerun through the CLI imports: the command, the runner and the
+    summary writer are plain Python (numpy, polars, scipy, matplotlib come with the stages,
+    the simulator's check of a changed pipeline, or a fresh evidence only)."""
+    import subprocess
+    import sys
+
+    from tests.support.processes import child_env
+
+    code = ("import sys; import fusionctl.cli, fusionctl.cli.campaign, fusionctl.campaign.runner; "
+            "print(sorted(m for m in ('numpy', 'polars', 'scipy', 'matplotlib') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=child_env(), check=True)
+    assert out.stdout.strip() == "[]"
