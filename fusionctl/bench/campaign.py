@@ -10,7 +10,9 @@ Figures (seconds, measured in this run, in a temporary folder):
   processing_jobs1_s     every stage but the simulation again (--force), 1 worker
   processing_jobs2_s     the same with 2 workers; speedup_jobs2 = jobs1 / jobs2
   rerun_nothing_changed_s   a second invocation with nothing changed, in process (target 0.3 s)
-  rerun_cli_s            the same through the `fusionctl` command (process start included)
+  rerun_cli_s            the same through the `fusionctl` command (process start included);
+                         *_cpu_s: the CPU seconds of each (stable under load, unlike wall);
+                         process_start_s: baseline, a bare `python -c pass`
   machine_speedup_2proc  baseline: 2 processes over 1 on fixed CPU work, measured around the
                          jobs runs (what --jobs 2 can gain at all on this machine right now)
   timeline_first_jobs2   the first run's timeline (campaign-summary.json "timeline"): critical
@@ -63,6 +65,18 @@ def machine_speedup(n: int = 6_000_000) -> float:
         list(ex.map(_busy, [n, n]))
         two = time.perf_counter() - t0
     return one / two
+
+
+def _child_seconds(args: list[str]) -> tuple[float, float]:
+    """Wall and CPU seconds (user + system) of ``python ARGS`` in a fresh process."""
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, *args], check=False, capture_output=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def _timed(pipe, root: Path, **kw) -> tuple[float, object]:
@@ -123,11 +137,12 @@ def run(quick: bool = False) -> dict:
         root = Path(tmp) / name
         first_s, first = _timed(pipe, root, jobs=2)
         what_if = schedule_what_if(pipe, root, first)
+        cpu0 = time.process_time()
         rerun_s, rerun = _timed(pipe, root, jobs=2)
-        t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "from fusionctl.cli import main; main()", "campaign",
-                        str(pipe), "--root", str(root), "--json"], check=False, capture_output=True)
-        cli_s = time.perf_counter() - t0
+        rerun_cpu_s = time.process_time() - cpu0
+        cli_s, cli_cpu_s = _child_seconds(["-c", "from fusionctl.cli import main; main()", "campaign",
+                                           str(pipe), "--root", str(root), "--json"])
+        start_s, start_cpu_s = _child_seconds(["-c", "pass"])
         capacity_before = machine_speedup()
         j1_s, j1 = _timed(pipe, root, jobs=1, force=True)
         j2_s, j2 = _timed(pipe, root, jobs=2, force=True)
@@ -159,7 +174,11 @@ def run(quick: bool = False) -> dict:
             "derived_over_raw (target 1.5)": disk["derived_over_raw"],
             "rerun_nothing_changed_s": round(rerun_s, 3),
             "rerun_computed_stages": rerun.computed_stages,
+            "rerun_nothing_changed_cpu_s": round(rerun_cpu_s, 3),
             "rerun_cli_s": round(cli_s, 3),
+            "rerun_cli_cpu_s": round(cli_cpu_s, 3),
+            "process_start_s (baseline)": round(start_s, 3),
+            "process_start_cpu_s (baseline)": round(start_cpu_s, 3),
             "target_first_run_s": 45.0,
             "target_rerun_s": 0.3,
         }
