@@ -28,7 +28,8 @@ OK = ("skipped", "computed")
 
 @dataclass
 class Node:
-    """One stage to run; ``prepare`` turns the finished dependencies into the stage's kwargs."""
+    """One stage to run; ``prepare`` turns the finished dependencies into the stage's kwargs (called
+    only when the stage is submitted, not for one that is up to date)."""
 
     id: str
     stage: str                                   # manifest name, e.g. "ingest", "estimate-ekf"
@@ -164,8 +165,16 @@ def _schedule(node: Node, state: dict[str, NodeState], executor: Executor, runni
     try:
         if node.extra_inputs is not None:
             inputs.update(node.extra_inputs())
+        chash = _config_hash(node.config)
+        mname = node.manifest or node.stage
+        key = cache.stage_key(mname, version, chash, inputs)
+        if not (force and node.forceable):
+            manifest = cache.read_manifest(cache.manifest_path(node.base, mname))
+            if cache.is_up_to_date(manifest, key, node.base):
+                finish(node, status="skipped", key=key, result=manifest.get("result"))
+                return
         kwargs = dict(node.kwargs)
-        if node.prepare is not None:
+        if node.prepare is not None:        # only for a stage that runs (the campaign report's writes a file)
             kwargs.update(node.prepare(ok))
     except Exception as exc:  # noqa: BLE001 - e.g. a raw file vanished: this stage fails, others go on
         from fusionctl.errors import FusionError
@@ -173,15 +182,6 @@ def _schedule(node: Node, state: dict[str, NodeState], executor: Executor, runni
         msg = str(exc) if isinstance(exc, FusionError) else f"{type(exc).__name__}: {exc}"
         finish(node, status="failed", error=msg)
         return
-    chash = _config_hash(node.config)
-    mname = node.manifest or node.stage
-    key = cache.stage_key(mname, version, chash, inputs)
-    mpath = cache.manifest_path(node.base, mname)
-    if not (force and node.forceable):
-        manifest = cache.read_manifest(mpath)
-        if cache.is_up_to_date(manifest, key, node.base):
-            finish(node, status="skipped", key=key, result=manifest.get("result"))
-            return
     task = Task(id=node.id, stage=mname, base=str(node.base), func=node.func, kwargs=kwargs, key=key,
                 version=version, config_hash=chash, inputs=inputs, outputs=node.outputs,
                 remove_on_failure=node.remove_on_failure)

@@ -80,16 +80,20 @@ def check_outputs(root: Path, runs: list[RunPlan]) -> None:
     """No output of the campaign may coincide with (or hold) a run folder, nor leave its folder
     through a symbolic link; UnsafeOutputError (exit 2) naming the folder, before anything is written."""
     dirs = [r.dir for r in runs]
+    real = {d: d.resolve() for d in dirs}
+    real_root = root.resolve()
     for r in runs:
-        if r.dir.resolve() == root.resolve():
+        if real[r.dir] == real_root:
             raise UnsafeOutputError(f"run '{r.name}' is the campaign root itself; the campaign writes its "
                                     "report and state there: put the run in a folder of its own", file=r.dir)
     for name in CAMPAIGN_OUTPUTS:
         check_output(root / name, root, inputs=dirs, what=f"campaign's {name}")
     for r in runs:
-        others = [d for d in dirs if d != r.dir]
+        # An output of run r lies inside r's folder: only a run folder inside it can be hit
+        # (the same test check_output makes, without resolving every other run per output).
+        inside = [d for d in dirs if d != r.dir and real[d].is_relative_to(real[r.dir])]
         for name in RUN_OUTPUTS:
-            check_output(r.dir / name, r.dir, inputs=others, what=f"run's {name}")
+            check_output(r.dir / name, r.dir, inputs=inside, what=f"run's {name}")
 
 
 @contextlib.contextmanager
