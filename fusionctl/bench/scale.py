@@ -4,7 +4,7 @@ Figures (measured in this run, in a temporary folder, each point in a fresh proc
   campaign_<k>x          a simulated campaign of k times the base runs (triangle at 150 mm/s,
                          repetitions; rpd, fk, complementary, ekf; self registration), run
                          with --jobs 2 from nothing: wall s, summed stage s, per-run stage s,
-                         peak RSS of the parent and of the largest worker (MB)
+                         peak RSS of the campaign process and of the largest worker (MB)
   recording_<k>x         `ingest_run` of a recording k times the base length (the ingest
                          benchmark's generated 500 Hz RTDE + IMU + optical + tracker run):
                          wall s, peak RSS MB, beside a bare polars.read_csv of its RTDE file
@@ -66,6 +66,7 @@ s = run_campaign({pipe!r}, {root!r}, jobs=2)
 wall = time.perf_counter() - t0
 print(json.dumps({{"wall_s": wall, "stage_s": sum(s.stage_seconds().values()), "runs": len(s.runs),
                   "failed": len(s.failed),
+                  "parent_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                   "worker_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}}))
 """
 
@@ -91,15 +92,16 @@ def campaign_scale(tmp: Path, factors: tuple[int, ...], fusion: bool = True) -> 
     for k in factors:
         pipe = tmp / f"scale{k}.toml"
         pipe.write_text(PIPELINE.format(reps=k, more=FUSION_ESTIMATORS if fusion else ""), encoding="utf-8")
-        _, parent_rss, text = _child(_CAMPAIGN_CHILD.format(pipe=str(pipe), root=str(tmp / f"campaign{k}")))
+        # wait4's peak RSS is the largest of the campaign process and its reaped workers
+        _, tree_rss, text = _child(_CAMPAIGN_CHILD.format(pipe=str(pipe), root=str(tmp / f"campaign{k}")))
         doc = json.loads(text.strip().splitlines()[-1])
         walls.append(doc["wall_s"])
         stages.append(doc["stage_s"])
-        rss.append(max(parent_rss, doc["worker_peak_rss_mb"]))
+        rss.append(tree_rss)
         out[f"campaign_{k}x"] = {"runs": doc["runs"], "failed_stages": doc["failed"],
                                  "wall_s": round(doc["wall_s"], 1), "stage_s": round(doc["stage_s"], 1),
                                  "stage_s_per_run": round(doc["stage_s"] / max(doc["runs"], 1), 2),
-                                 "parent_peak_rss_mb": round(parent_rss),
+                                 "parent_peak_rss_mb": round(doc["parent_peak_rss_mb"]),
                                  "worker_peak_rss_mb": round(doc["worker_peak_rss_mb"])}
     out["campaign_wall_growth_exponent"] = _exponent(list(factors), walls)
     out["campaign_stage_time_growth_exponent"] = _exponent(list(factors), stages)
