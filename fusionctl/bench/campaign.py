@@ -10,9 +10,19 @@ Figures (seconds, measured in this run, in a temporary folder):
   processing_jobs1_s     every stage but the simulation again (--force), 1 worker
   processing_jobs2_s     the same with 2 workers; speedup_jobs2 = jobs1 / jobs2
   rerun_nothing_changed_s   a second invocation with nothing changed, in process (target 0.3 s)
-  rerun_cli_s            the same through the `fusionctl` command (process start included)
+  rerun_cli_s            the same through the `fusionctl` command (process start included);
+                         *_cpu_s: the CPU seconds of each (stable under load, unlike wall);
+                         process_start_s: baseline, a bare `python -c pass`
   machine_speedup_2proc  baseline: 2 processes over 1 on fixed CPU work, measured around the
                          jobs runs (what --jobs 2 can gain at all on this machine right now)
+  timeline_first_jobs2   the first run's timeline (campaign-summary.json "timeline"): critical
+                         path (longest dependency chain of stage seconds) and its stages, work
+                         (stage seconds summed), floor = max(critical path, work / 2),
+                         utilisation = work / (2 x wall), seconds with 0/1/2 stages running,
+                         the longest idle gaps of the workers
+  schedule_what_if_s     the first run's stage seconds replayed on 2 workers by the graph
+                         runner's rule (list scheduling) in the critical-path-first order and,
+                         the baseline, in the plan order used before (depth first, run by run)
 ``quick`` uses the demo pipeline (3 runs) instead of the paper's 25.
 """
 
@@ -24,8 +34,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from fusionctl.campaign.discover import discover_runs, simulated_runs
 from fusionctl.campaign.pipeline import load_pipeline
+from fusionctl.campaign.plan import CAMPAIGN, node_id, plan_graph
 from fusionctl.campaign.runner import run_campaign
+from fusionctl.campaign.tasks import default_stages
+from fusionctl.campaign.timeline import critical_path, list_schedule
 
 
 def _busy(n: int) -> int:
@@ -53,6 +67,18 @@ def machine_speedup(n: int = 6_000_000) -> float:
     return one / two
 
 
+def _child_seconds(args: list[str]) -> tuple[float, float]:
+    """Wall and CPU seconds (user + system) of ``python ARGS`` in a fresh process."""
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, *args], check=False, capture_output=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
 def _timed(pipe, root: Path, **kw) -> tuple[float, object]:
     t0 = time.perf_counter()
     summary = run_campaign(pipe, root, **kw)
@@ -70,17 +96,53 @@ def _shares(stage_seconds: dict[str, float]) -> dict[str, float]:
     return {k: round(100 * v / total, 1) for k, v in sorted(grouped.items(), key=lambda kv: -kv[1])}
 
 
+def timeline_figures(timeline: dict | None) -> dict:
+    """The headline of a summary's timeline: chain as "run/stage seconds", the 3 longest idle gaps."""
+    if not timeline:
+        return {}
+    out = {k: timeline[k] for k in ("wall_s", "work_s", "cpu_s", "critical_path_s", "floor_s",
+                                    "critical_path_cpu_s", "floor_cpu_s", "utilisation",
+                                    "seconds_with_n_running", "idle_gap_s", "first_stage_start_s",
+                                    "last_stage_end_s", "worker_processes")}
+    out["critical_path"] = " -> ".join(f"{nid} {sec:g}" for nid, sec in timeline["critical_path"])
+    out["longest_idle_gaps"] = [f"{g['seconds']:g} s from {g['from_s']:g} s before {g['before']}"
+                                for g in timeline["idle_gaps"][:3]]
+    return out
+
+
+def schedule_what_if(pipe_file: Path, root: Path, summary, workers: int = 2) -> dict:
+    """``summary``'s stage seconds (wall, and CPU: ``_cpu``) replayed on ``workers`` by list
+    scheduling, in the critical-path-first order and in the plan order before it (the baseline)."""
+    pipe = load_pipeline(pipe_file, check_estimators=False, check_simulate=False)
+    runs = simulated_runs(pipe, root) if pipe.simulate is not None else discover_runs(pipe, root)
+    ordered = plan_graph(pipe, root, runs, default_stages())
+    before = plan_graph(pipe, root, runs, default_stages(), prioritise=False)
+    out = {}
+    for field, tag in (("elapsed_s", ""), ("cpu_s", "_cpu")):
+        seconds = {node_id(run, stage): float(e.get(field) or 0.0)
+                   for run, doc in summary.runs.items() for stage, e in doc["stages"].items()}
+        seconds.update({node_id(CAMPAIGN, stage): float(e.get(field) or 0.0) for stage, e in summary.campaign.items()})
+        work = sum(seconds.values())
+        cp, _ = critical_path(ordered, seconds)
+        out.update({f"critical_path_first{tag}_s": round(list_schedule(ordered, seconds, workers), 2),
+                    f"plan_order_before{tag}_s (baseline)": round(list_schedule(before, seconds, workers), 2),
+                    f"floor{tag}_s": round(max(cp, work / workers), 2)})
+    return out
+
+
 def run(quick: bool = False) -> dict:
     name = "demo" if quick else "walderich2024"
     pipe = load_pipeline(name).file     # by path, as the CLI does (validation cached in the root)
     with tempfile.TemporaryDirectory(prefix="fusionctl-bench-campaign-") as tmp:
         root = Path(tmp) / name
         first_s, first = _timed(pipe, root, jobs=2)
+        what_if = schedule_what_if(pipe, root, first)
+        cpu0 = time.process_time()
         rerun_s, rerun = _timed(pipe, root, jobs=2)
-        t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "from fusionctl.cli import main; main()", "campaign",
-                        str(pipe), "--root", str(root), "--json"], check=False, capture_output=True)
-        cli_s = time.perf_counter() - t0
+        rerun_cpu_s = time.process_time() - cpu0
+        cli_s, cli_cpu_s = _child_seconds(["-c", "from fusionctl.cli import main; main()", "campaign",
+                                           str(pipe), "--root", str(root), "--json"])
+        start_s, start_cpu_s = _child_seconds(["-c", "pass"])
         capacity_before = machine_speedup()
         j1_s, j1 = _timed(pipe, root, jobs=1, force=True)
         j2_s, j2 = _timed(pipe, root, jobs=2, force=True)
@@ -94,12 +156,15 @@ def run(quick: bool = False) -> dict:
             "stages": first.computed_stages + first.skipped_stages + first.blocked_stages + len(first.failed),
             "failed_stages": len(first.failed),
             "first_run_jobs2_s": round(first_s, 2),
+            "timeline_first_jobs2": timeline_figures(first.timeline),
+            "schedule_what_if_s (first run's stage seconds, 2 workers)": what_if,
             "stage_seconds_jobs1": j1.stage_seconds(),
             "stage_share_percent_jobs1": shares,
             "report_share_percent_jobs1": shares.get("report", 0.0),
             "target_report_share_percent": 20.0,
             "processing_jobs1_s": round(j1_s, 2),
             "processing_jobs2_s": round(j2_s, 2),
+            "timeline_processing_jobs2": timeline_figures(j2.timeline),
             "speedup_jobs2": round(j1_s / j2_s, 2) if j2_s > 0 else None,
             "machine_speedup_2proc": round(capacity, 2),
             "stage_seconds_sum_jobs1": round(sum(j1.stage_seconds().values()), 1),
@@ -109,7 +174,11 @@ def run(quick: bool = False) -> dict:
             "derived_over_raw (target 1.5)": disk["derived_over_raw"],
             "rerun_nothing_changed_s": round(rerun_s, 3),
             "rerun_computed_stages": rerun.computed_stages,
+            "rerun_nothing_changed_cpu_s": round(rerun_cpu_s, 3),
             "rerun_cli_s": round(cli_s, 3),
+            "rerun_cli_cpu_s": round(cli_cpu_s, 3),
+            "process_start_s (baseline)": round(start_s, 3),
+            "process_start_cpu_s (baseline)": round(start_cpu_s, 3),
             "target_first_run_s": 45.0,
             "target_rerun_s": 0.3,
         }

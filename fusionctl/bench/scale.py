@@ -4,13 +4,15 @@ Figures (measured in this run, in a temporary folder, each point in a fresh proc
   campaign_<k>x          a simulated campaign of k times the base runs (triangle at 150 mm/s,
                          repetitions; rpd, fk, complementary, ekf; self registration), run
                          with --jobs 2 from nothing: wall s, summed stage s, per-run stage s,
-                         peak RSS of the parent and of the largest worker (MB)
+                         peak RSS of the campaign process and of the largest worker (MB)
   recording_<k>x         `ingest_run` of a recording k times the base length (the ingest
                          benchmark's generated 500 Hz RTDE + IMU + optical + tracker run):
                          wall s, peak RSS MB, beside a bare polars.read_csv of its RTDE file
                          (the baseline: what reading it alone costs) in the same run
   *_growth_exponent      log(cost ratio) / log(size ratio) between the two largest points:
                          1 = linear, below 1 = better (fixed costs), above 1 = worse
+  linear_or_better       every growth exponent of time and memory at most 1.1 (linear, with
+                         a tenth for noise)
 Full: campaign 1x/4x/16x of 1 run, recordings 1x/10x/60x of 6 s. ``quick`` (a smoke run
 for 2 busy cores): campaign 1x/2x/4x with rpd and fk only, recordings 1x/10x/60x of 2 s.
 """
@@ -64,8 +66,16 @@ s = run_campaign({pipe!r}, {root!r}, jobs=2)
 wall = time.perf_counter() - t0
 print(json.dumps({{"wall_s": wall, "stage_s": sum(s.stage_seconds().values()), "runs": len(s.runs),
                   "failed": len(s.failed),
+                  "parent_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                   "worker_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}}))
 """
+
+
+CAMPAIGN_FACTORS = (1, 4, 16)          # times the base campaign's runs
+QUICK_CAMPAIGN_FACTORS = (1, 2, 4)
+RECORDING_FACTORS = (1, 10, 60)        # times the base recording's length
+RECORDING_BASE_S = {False: 6.0, True: 2.0}   # by quick
+LINEAR_TOLERANCE = 1.1
 
 
 def _exponent(sizes: list[float], costs: list[float]) -> float | None:
@@ -82,15 +92,16 @@ def campaign_scale(tmp: Path, factors: tuple[int, ...], fusion: bool = True) -> 
     for k in factors:
         pipe = tmp / f"scale{k}.toml"
         pipe.write_text(PIPELINE.format(reps=k, more=FUSION_ESTIMATORS if fusion else ""), encoding="utf-8")
-        _, parent_rss, text = _child(_CAMPAIGN_CHILD.format(pipe=str(pipe), root=str(tmp / f"campaign{k}")))
+        # wait4's peak RSS is the largest of the campaign process and its reaped workers
+        _, tree_rss, text = _child(_CAMPAIGN_CHILD.format(pipe=str(pipe), root=str(tmp / f"campaign{k}")))
         doc = json.loads(text.strip().splitlines()[-1])
         walls.append(doc["wall_s"])
         stages.append(doc["stage_s"])
-        rss.append(max(parent_rss, doc["worker_peak_rss_mb"]))
+        rss.append(tree_rss)
         out[f"campaign_{k}x"] = {"runs": doc["runs"], "failed_stages": doc["failed"],
                                  "wall_s": round(doc["wall_s"], 1), "stage_s": round(doc["stage_s"], 1),
                                  "stage_s_per_run": round(doc["stage_s"] / max(doc["runs"], 1), 2),
-                                 "parent_peak_rss_mb": round(parent_rss),
+                                 "parent_peak_rss_mb": round(doc["parent_peak_rss_mb"]),
                                  "worker_peak_rss_mb": round(doc["worker_peak_rss_mb"])}
     out["campaign_wall_growth_exponent"] = _exponent(list(factors), walls)
     out["campaign_stage_time_growth_exponent"] = _exponent(list(factors), stages)
@@ -120,10 +131,18 @@ def recording_scale(tmp: Path, base_s: float, factors: tuple[int, ...]) -> dict:
     return out
 
 
+def linear_or_better(figures: dict) -> bool | None:
+    """True when every time and memory growth exponent in ``figures`` is at most
+    ``LINEAR_TOLERANCE`` (None: none could be computed); the baselines' exponents do not count."""
+    exps = [v for k, v in figures.items() if k.endswith("_growth_exponent") and v is not None]
+    return all(v <= LINEAR_TOLERANCE for v in exps) if exps else None
+
+
 def run(quick: bool = False) -> dict:
     with tempfile.TemporaryDirectory(prefix="fusionctl-bench-scale-") as tmp:
         tmp = Path(tmp)
-        figures = campaign_scale(tmp, (1, 2, 4) if quick else (1, 4, 16), fusion=not quick)
-        figures.update(recording_scale(tmp, 2.0 if quick else 6.0, (1, 10, 60)))
+        figures = campaign_scale(tmp, QUICK_CAMPAIGN_FACTORS if quick else CAMPAIGN_FACTORS, fusion=not quick)
+        figures.update(recording_scale(tmp, RECORDING_BASE_S[quick], RECORDING_FACTORS))
         figures["process_start_s (baseline)"] = round(_child("pass")[0], 3)
+        figures["linear_or_better"] = linear_or_better(figures)
         return figures
