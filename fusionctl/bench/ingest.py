@@ -269,7 +269,7 @@ PROFILE_POINTS = (
     ("clock fit: mapping the times, timing.json", "fusionctl.stages.ingest", "align_streams"),
     ("aligned/: Parquet writes", "fusionctl.stages.ingest", "write_table"),
     ("aligned/: Parquet writes", "fusionctl.stages.ingest", "_write_aligned_robot"),
-    ("views: resampled views", "fusionctl.stages.ingest", "write_view"),
+    ("views: resampled views", "fusionctl.stages.ingest", "write_aligned_view"),
 )
 
 

@@ -135,3 +135,18 @@ def test_campaign_bench_groups_estimators_in_the_shares():
 
     shares = _shares({"ingest": 2.0, "estimate-rpd": 1.0, "estimate-ekf": 3.0, "report": 4.0})
     assert shares == {"estimators": 40.0, "report": 40.0, "ingest": 20.0}
+
+
+def test_ingest_bench_profile_points_name_functions_that_exist():
+    # the profile wraps each (module, attribute) for the duration of an ingest: a renamed
+    # function must fail here, not in the middle of `fusionctl bench ingest`
+    import importlib
+
+    from fusionctl.bench.ingest import PROFILE_POINTS
+
+    for category, module, attr in PROFILE_POINTS:
+        owner = importlib.import_module(module)
+        *path, name = attr.split(".")
+        for part in path:
+            owner = getattr(owner, part)
+        assert callable(owner.__dict__.get(name)), (category, module, attr)
