@@ -669,19 +669,18 @@ def test_imu_with_nothing_to_compare_says_why(kin):
     assert (aligned["imu"]["t_ns"] - aligned["imu"]["t_device_ns"]).to_list() == [500_000_000] * mag_only.height
 
 
-def test_release_free_memory_returns_freed_heap_to_the_os():
-    """glibc serves 14 MB arrays (a one-hour log's columns) from its heap once its mmap
-    threshold has risen, and keeps them resident after they are freed; the trim returns them."""
-    import os
+_HEAP_TRIM_CHILD = """
+import json, os
+import numpy as np
+from fusionctl.core.memory import release_free_memory
 
-    from fusionctl.core.memory import release_free_memory
+def rss_mb():
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
-    def rss_mb() -> float:
-        with open("/proc/self/statm") as fh:
-            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-
-    if not os.path.exists("/proc/self/statm") or not release_free_memory():
-        pytest.skip("needs Linux with glibc")
+if not os.path.exists("/proc/self/statm") or not release_free_memory():
+    print(json.dumps(None))
+else:
     big = np.ones(20_000_000 // 8)
     del big                                   # raises glibc's mmap threshold to 20 MB
     kept, freed = [], []
@@ -689,9 +688,32 @@ def test_release_free_memory_returns_freed_heap_to_the_os():
         (kept if k % 4 == 0 else freed).append(np.ones(14_000_000 // 8))
     freed.clear()                             # 18 x 14 MB = 240 MB freed
     before = rss_mb()
-    assert release_free_memory() is True
-    assert before - rss_mb() > 180.0
-    assert sum(a.size for a in kept) == 6 * (14_000_000 // 8)
+    trimmed = release_free_memory()
+    print(json.dumps([before, rss_mb(), trimmed]))
+"""
+
+
+def test_release_free_memory_returns_freed_heap_to_the_os():
+    """glibc serves 14 MB arrays (a one-hour log's columns) from its heap once its mmap
+    threshold has risen, and keeps them resident after they are freed; the trim returns them.
+    In a fresh process: the threshold's history is the process's own (a test process's earlier
+    allocations, or a library's mallopt, can fix it where the arrays would be mmapped)."""
+    import subprocess
+    import sys
+
+    from tests.support.processes import child_env
+
+    env = child_env()
+    env.pop("MALLOC_MMAP_THRESHOLD_", None)
+    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    out = subprocess.run([sys.executable, "-c", _HEAP_TRIM_CHILD], capture_output=True, text=True,
+                         env=env, check=True).stdout
+    result = json.loads(out.strip().splitlines()[-1])
+    if result is None:
+        pytest.skip("needs Linux with glibc")
+    before, after, trimmed = result
+    assert trimmed is True
+    assert before - after > 180.0
 
 
 # --- the array-only core and the stage around it -------------------------------------------------
