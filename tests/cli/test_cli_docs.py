@@ -84,3 +84,22 @@ def test_json_on_every_command_that_computes_with_a_documented_shape():
         assert opts, f"{name} has no --json"
         help_text = opts[0].help or ""
         assert len(help_text) > 25, f"{name}: --json help does not say what is printed: {help_text!r}"
+
+
+def test_python_dash_m_fusionctl_is_the_same_command_line(tmp_path):
+    # the console script may be missing (a venv without its bin/ on PATH): `python -m fusionctl`
+    # runs the same group, with the same exit codes for bad usage
+    import subprocess
+    import sys
+
+    from tests.support.processes import child_env
+
+    ok = subprocess.run([sys.executable, "-m", "fusionctl", "--help"], capture_output=True, text=True,
+                        env=child_env(), cwd=tmp_path)
+    assert ok.returncode == 0
+    assert "Usage: python -m fusionctl" in ok.stdout
+    assert all(name in ok.stdout for name in ("ingest", "run", "evaluate", "report", "campaign"))
+    bad = subprocess.run([sys.executable, "-m", "fusionctl", "no-such-command"], capture_output=True,
+                         text=True, env=child_env(), cwd=tmp_path)
+    assert bad.returncode == 2
+    assert "No such command 'no-such-command'" in bad.stderr

@@ -22,7 +22,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("fusionctl_estimators", "fusionctl.testing", "fusionctl.plugin_scaffold"),
     ("fusionctl.stages", "fusionctl.report"),
     ("fusionctl.campaign",),
-    ("fusionctl.bench", "fusionctl.cli"),
+    ("fusionctl.bench", "fusionctl.cli", "fusionctl.__main__"),
 )
 # What core never touches: tables, files' formats, config, the terminal.
 NOT_IN_CORE = ("polars", "pyarrow", "json", "tomllib", "tomli_w", "csv", "click", "jinja2", "matplotlib", "rerun")
