@@ -7,14 +7,18 @@ import click
 from fusionctl.errors import FusionError
 
 
-class NotBuiltError(FusionError):
-    """A command whose capability has not been built yet."""
-
-    exit_code = 1
+class RunsFailed(FusionError):
+    """Some items of a batch failed (each was reported as it failed)."""
 
 
-def not_built(command: str, issue: int) -> None:
-    raise NotBuiltError(f"'fusionctl {command}' is not built yet (tracked in issue {issue}).")
+def runs_failed(failed: int, total: int, what: str, names: list[str], rest: str,
+                exit_codes: list[int]) -> RunsFailed:
+    """The error that ends a batch of ``total`` ``what`` of which ``failed`` failed (``names``
+    listed, ``rest`` says what became of the others): exit 1 if any failure was exit 1, else 2
+    (every failure a usage or config error)."""
+    err = RunsFailed(f"{failed} of {total} {what} failed ({', '.join(names)}); {rest}")
+    err.exit_code = 1 if 1 in exit_codes else 2
+    return err
 
 
 run_dirs_argument = click.argument("run_dirs", nargs=-1, required=True,

@@ -11,14 +11,10 @@ from pathlib import Path
 import click
 
 from fusionctl.cli._progress import stage_line
-from fusionctl.cli._common import jobs_option, map_runs, run_dirs_argument
+from fusionctl.cli._common import jobs_option, map_runs, run_dirs_argument, runs_failed
 from fusionctl.core.registration import LOSSES
 from fusionctl.errors import FusionError
 from fusionctl.stages.evaluate import MODES, SOURCES, evaluate_run, write_summary
-
-
-class RunsFailed(FusionError):
-    """Some runs of a batch could not be evaluated (each was reported above)."""
 
 
 def _um(v) -> str:
@@ -124,10 +120,8 @@ def command(run_dirs, mode, source, registration, calibration, estimators, summa
         write_summary([Path(r) for r in ok], summary_file)
         click.echo(f"campaign summary: {summary_file}", err=True)
     if failures:
-        err = RunsFailed(f"{len(failures)} of {len(run_dirs)} runs failed ({', '.join(r for r, _ in failures)}); "
-                         "the others were evaluated.")
-        err.exit_code = 1 if any(e.exit_code == 1 for _, e in failures) else 2
-        raise err
+        raise runs_failed(len(failures), len(run_dirs), "runs", [r for r, _ in failures], "the others were evaluated.",
+                          [e.exit_code for _, e in failures])
 
 
 def _pose_tables(run_dirs, calibration, as_json) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-from fusionctl.cli._common import jobs_option, map_runs, resolve_jobs, run_dirs_argument
+from fusionctl.cli._common import jobs_option, map_runs, resolve_jobs, run_dirs_argument, runs_failed
 from fusionctl.cli._progress import run_notes, stage_line
 from fusionctl.errors import ConfigError, FusionError
 from fusionctl.stages.ingest import IngestResult, ingest_run
@@ -23,10 +23,6 @@ ODDITIES = {
     "gaps": "gaps", "samples_missing": "samples missing", "dropouts": "beam dropouts",
     "velocity_null": "velocities null (no neighbour)",
 }
-
-
-class RunsFailed(FusionError):
-    """Some runs of a batch failed to ingest (each was reported above)."""
 
 
 def parse_formats(pairs: tuple[str, ...]) -> dict[str, str]:
@@ -134,10 +130,8 @@ def run_many(run_dirs, fn, as_json_out: bool, jobs: int | None = 1, stage: str =
         return
     if len(run_dirs) == 1:
         raise failures[0][1]
-    err = RunsFailed(f"{len(failures)} of {len(run_dirs)} runs failed ({', '.join(r for r, _ in failures)}); "
-                     "the others were ingested.")
-    err.exit_code = 1 if any(e.exit_code == 1 for _, e in failures) else 2
-    raise err
+    raise runs_failed(len(failures), len(run_dirs), "runs", [r for r, _ in failures], "the others were ingested.",
+                      [e.exit_code for _, e in failures])
 
 
 def checked_rates(ctx: click.Context, param: click.Parameter, rates: tuple[float, ...]) -> tuple[float, ...]:

@@ -9,15 +9,11 @@ from pathlib import Path
 
 import click
 
-from fusionctl.cli._common import jobs_option, json_option, map_runs, resolve_jobs, run_dirs_argument
+from fusionctl.cli._common import jobs_option, json_option, map_runs, resolve_jobs, run_dirs_argument, runs_failed
 from fusionctl.config import load_toml, parse_set_pairs
-from fusionctl.errors import ConfigError, FusionError
+from fusionctl.errors import ConfigError
 from fusionctl.estimators import registry
 from fusionctl.stages.estimate import DEFAULT_TIMEOUT_S, Outcome, check_label, check_timeout, merge_values, run_batch
-
-
-class RunsFailed(FusionError):
-    """Some estimator runs of a batch failed (each was reported above)."""
 
 
 @click.command("run")
@@ -104,10 +100,8 @@ def command(run_dirs, names, set_pairs, config_file, labels, calibration, robot,
         return
     if len(outcomes) == 1:
         raise failed[0].error
-    err = RunsFailed(f"{len(failed)} of {len(outcomes)} estimator runs failed "
-                     f"({', '.join(sorted({o.job.label for o in failed}))}); the others were written.")
-    err.exit_code = 1 if any(o.error.exit_code == 1 for o in failed) else 2
-    raise err
+    raise runs_failed(len(failed), len(outcomes), "estimator runs", sorted({o.job.label for o in failed}),
+                      "the others were written.", [o.error.exit_code for o in failed])
 
 
 def _warn(run, message: str) -> None:

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import click
 
-from fusionctl.cli._common import jobs_option, json_option, map_runs, run_dirs_argument
-from fusionctl.cli.ingest import RunsFailed, checked_rates
+from fusionctl.cli._common import jobs_option, json_option, map_runs, run_dirs_argument, runs_failed
+from fusionctl.cli.ingest import checked_rates
 from fusionctl.errors import FusionError, storage_error
 from fusionctl.rundir import RunDir
 from fusionctl.stages.views import cached_view, view_name
@@ -62,7 +62,5 @@ def command(run_dirs, rate, jobs, as_json) -> None:
     if as_json:
         click.echo(json.dumps(done, indent=2, sort_keys=True))
     if failures:
-        err = RunsFailed(f"{len(failures)} of {len(run_dirs)} runs failed ({', '.join(r for r, _ in failures)}); "
-                         "the others' views were written.")
-        err.exit_code = 2 if all(e.exit_code == 2 for _, e in failures) else 1
-        raise err
+        raise runs_failed(len(failures), len(run_dirs), "runs", [r for r, _ in failures],
+                          "the others' views were written.", [e.exit_code for _, e in failures])
