@@ -11,6 +11,19 @@ class RunsFailed(FusionError):
     """Some items of a batch failed (each was reported as it failed)."""
 
 
+def successes(outcomes, n_runs: int, failures: list):
+    """The ``(run, result)`` of each successful outcome of :func:`map_runs`; a failure is raised
+    when it is the only run, else printed on stderr and appended to ``failures`` as ``(run, error)``."""
+    for run, ok, value in outcomes:
+        if ok:
+            yield run, value
+        elif n_runs == 1:
+            raise value
+        else:
+            click.secho(f"failed: {run}: {value}", fg="red", err=True)
+            failures.append((run, value))
+
+
 def runs_failed(failed: int, total: int, what: str, names: list[str], rest: str,
                 exit_codes: list[int]) -> RunsFailed:
     """The error that ends a batch of ``total`` ``what`` of which ``failed`` failed (``names``

@@ -11,7 +11,7 @@ from pathlib import Path
 import click
 
 from fusionctl.cli._progress import stage_line
-from fusionctl.cli._common import jobs_option, map_runs, run_dirs_argument, runs_failed
+from fusionctl.cli._common import jobs_option, map_runs, run_dirs_argument, runs_failed, successes
 from fusionctl.core.registration import LOSSES
 from fusionctl.errors import FusionError
 from fusionctl.stages.evaluate import MODES, SOURCES, evaluate_run, write_summary
@@ -99,15 +99,9 @@ def command(run_dirs, mode, source, registration, calibration, estimators, summa
                             estimators=list(estimators) or None, calibration=calibration, force=force, robust=robust)
     t0 = time.perf_counter()
     tty = sys.stderr.isatty()
-    for run, ok, doc in map_runs(one, run_dirs, jobs):
-        if ok and not tty and not as_json:           # piped: one log line per finished stage (seconds since the command began)
+    for run, doc in successes(map_runs(one, run_dirs, jobs), len(run_dirs), failures):
+        if not tty and not as_json:           # piped: one log line per finished stage (seconds since the command began)
             click.echo(stage_line("computed", "evaluate", Path(run).name, time.perf_counter() - t0), err=True)
-        if not ok:
-            if len(run_dirs) == 1:
-                raise doc
-            click.secho(f"failed: {run}: {doc}", fg="red", err=True)
-            failures.append((run, doc))
-            continue
         docs.append(doc)
         if not as_json:
             click.echo("\n".join(summary(doc)))

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from fusionctl.cli._common import jobs_option, json_option, map_runs, run_dirs_argument, runs_failed
+from fusionctl.cli._common import jobs_option, json_option, map_runs, run_dirs_argument, runs_failed, successes
 from fusionctl.cli.ingest import checked_rates
 from fusionctl.errors import FusionError, storage_error
 from fusionctl.rundir import RunDir
@@ -49,13 +49,8 @@ def command(run_dirs, rate, jobs, as_json) -> None:
     """
     done: dict[str, list[str]] = {}
     failures: list[tuple[str, FusionError]] = []
-    for run, ok, value in map_runs(functools.partial(write_views, rates=rate), run_dirs, jobs):
-        if not ok:
-            if len(run_dirs) == 1:
-                raise value
-            click.secho(f"failed: {run}: {value}", fg="red", err=True)
-            failures.append((run, value))
-            continue
+    for run, value in successes(map_runs(functools.partial(write_views, rates=rate), run_dirs, jobs),
+                                len(run_dirs), failures):
         done[str(run)] = value
         if not as_json:
             click.echo(f"{run}: " + ", ".join(Path(p).name for p in value))

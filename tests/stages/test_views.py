@@ -162,6 +162,11 @@ def test_views_command(run, tmp_path, made):
     res = CliRunner().invoke(cli, ["views", str(bare), "--rate", "100"])
     assert res.exit_code == 1 and str(bare / "aligned" / "robot.parquet") in res.stderr
     assert not (bare / "aligned").exists()     # nothing half-written
+    res = CliRunner().invoke(cli, ["views", str(run), str(bare), "--rate", "250", "--jobs", "1"])
+    assert res.exit_code == 1                  # the good run's view written, the failure named
+    assert f"failed: {bare}: " in res.stderr
+    assert f"1 of 2 runs failed ({bare}); the others' views were written." in res.stderr
+    assert (run / "aligned" / "resampled_250hz.parquet").is_file()
 
 
 def test_a_view_in_requires_is_made_by_the_input_check(run, made):
