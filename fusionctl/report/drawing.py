@@ -7,8 +7,11 @@ Colours come from ``fusionctl.report.model.colour`` so a source looks the same e
 from __future__ import annotations
 
 import base64
+import contextlib
 import functools
+import gc
 import io
+import threading
 from dataclasses import dataclass
 
 import matplotlib
@@ -126,6 +129,38 @@ def report_style(fn):
         with matplotlib.rc_context(RC):
             return fn(*a, **kw)
     return wrapper
+
+
+GC_GEN0_THRESHOLD = 50_000     # while drawing (Python's default: 700)
+_gc_lock = threading.Lock()
+_gc_depth = 0
+_gc_saved: tuple[int, ...] = ()
+
+
+@contextlib.contextmanager
+def fewer_collections():
+    """Python's cyclic garbage collector runs less often inside (a gen-0 threshold of
+    ``GC_GEN0_THRESHOLD`` allocations); the old thresholds come back when the outermost
+    of nested or concurrent uses ends.
+
+    Why: matplotlib allocates tens of thousands of short-lived objects per figure and
+    keeps the pooled figures' hundreds of thousands alive, so the default threshold
+    triggers collections that traverse them again and again: 5-10 % of a run report's
+    drawing time (``fusionctl bench report``). Garbage is still collected.
+    """
+    global _gc_depth, _gc_saved
+    with _gc_lock:
+        if _gc_depth == 0:
+            _gc_saved = gc.get_threshold()
+            gc.set_threshold(max(GC_GEN0_THRESHOLD, _gc_saved[0]), *_gc_saved[1:])
+        _gc_depth += 1
+    try:
+        yield
+    finally:
+        with _gc_lock:
+            _gc_depth -= 1
+            if _gc_depth == 0:
+                gc.set_threshold(*_gc_saved)
 
 
 def column_points(fig: MplFigure, ax) -> int:

@@ -11,17 +11,21 @@ from __future__ import annotations
 import matplotlib
 import numpy as np
 from matplotlib.figure import Figure as MplFigure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
+from matplotlib.ticker import NullLocator
 
 from fusionctl.report import analysis
 from fusionctl.report.drawing import (
-    METRIC_TITLE, Figure, bar_panel, break_at_gaps, column_points, encode_png, pooled_figure,
-    report_style, safe_label,
+    METRIC_TITLE, Figure, bar_panel, break_at_gaps, column_points, encode_png, fewer_collections,
+    pooled_figure, report_style, safe_label,
 )
 from fusionctl.report.model import RunData, Trace, colour, estimator_family, estimator_order
 
 MAX_LINE_POINTS = 3000    # per line: ~3 per pixel of a 10 in figure (min/max kept where it matters)
 VERTEX_GAP_M = 0.5e-3  # Fig. 9 detail: left out on either side of an interior waypoint
 ARROW = "#e0201b"  # the paper marks the direction of motion with a red arrow
+NIS_BAND = "#2ca02c"  # what a consistent filter's NIS mean stays in
 
 
 def _style(tr: Trace) -> dict:
@@ -458,27 +462,38 @@ def nis_figure(data: RunData) -> Figure:
     if not rows:
         meta.reason = "No estimator wrote NIS diagnostics (nis_* columns)."
         return meta
-    fig, axes = pooled_figure(10.5, 1.9 * len(rows) + 0.6, len(rows), 1, margins=(0.8, 1.95, 0.3, 0.5),
-                     hspace=0.45, sharex=True)
+    # One legend for the figure (the panels differ only in colour and dof, which the titles
+    # give), and no minor ticks on the log axes: nine legends and the minor ticks were half
+    # of the figure's drawing time (issue #17).
+    fig, axes = pooled_figure(10.5, 1.9 * len(rows) + 0.9, len(rows), 1, margins=(0.8, 0.2, 0.3, 0.8),
+                              hspace=0.45, sharex=True)
+    banded = False
     for ax, (name, sensor, t, v) in zip(axes[:, 0], rows):
         dof = data.estimators[name].meta.get("nis_dof_used", {}).get(sensor, 0)
         rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 1.0
         window = max(2, int(round(rate)))  # a one-second moving mean
         sl = analysis.decimate(len(t), 4000)
         ax.plot(t[sl], v[sl], ls="none", marker=".", ms=1.5, color=colour(name), alpha=0.35)
-        ax.plot(t, analysis.moving_mean(v, window), color=colour(name), lw=1.1,
-                label="1 s moving mean")
+        ax.plot(t, analysis.moving_mean(v, window), color=colour(name), lw=1.1)
         if dof > 0:
             lo, hi = analysis.nis_band(dof, window)
-            ax.axhspan(lo, hi, color="#2ca02c", alpha=0.12, lw=0, label="95 % band of the mean")
-            ax.axhline(dof, color="#2ca02c", lw=0.8, ls="--", label=f"expected mean = {dof}")
+            ax.axhspan(lo, hi, color=NIS_BAND, alpha=0.12, lw=0)
+            ax.axhline(dof, color=NIS_BAND, lw=0.8, ls="--")
+            banded = True
         ax.set_yscale("log")
+        ax.yaxis.set_minor_locator(NullLocator())
         ax.set_ylabel("NIS")
         ax.set_title(f"{safe_label(data.traces[name].label)}, {safe_label(sensor)} updates"
-                     + (f" ({dof} components)" if dof else " (dof unknown: no band)"), loc="left")
-        ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0))
+                     + (f" ({dof} components: expected mean {dof})" if dof else " (dof unknown: no band)"),
+                     loc="left")
         _shade_standstill(ax, data)
     axes[-1, 0].set_xlabel("time since the first robot sample (s)")
+    handles = [Line2D([], [], ls="none", marker=".", ms=5, color="#555555", label="NIS of an update"),
+               Line2D([], [], color="#555555", lw=1.1, label="1 s moving mean (the panel's estimator colour)")]
+    if banded:
+        handles += [Patch(color=NIS_BAND, alpha=0.12, lw=0, label="95 % band of the mean"),
+                    Line2D([], [], color=NIS_BAND, lw=0.8, ls="--", label="expected mean = dof")]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), bbox_to_anchor=(0.5, 0.0))
     meta.png = encode_png(fig)
     meta.caption = ("Normalised innovation squared of each update (dots) and its 1 s moving mean. A "
                     "consistent filter keeps the mean inside the green band around the number of "
@@ -523,12 +538,13 @@ def streams_figure(data: RunData) -> Figure:
 
 def run_figures(data: RunData) -> list[Figure]:
     """Every figure of a run report, in page order (undrawable ones carry their reason)."""
-    out = [xy_overlay(data), corner_zoom(data), fk_rpd_tracker(data), iso_detail(data),
-           errors_over_time(data, "tracker")]
-    if "truth" in data.traces:
-        out.append(errors_over_time(data, "truth"))
-    out.append(metric_bars(data, str(data.metrics.get("reference", "tracker"))))
-    if any(isinstance(e.get("truth"), dict) for e in data.metrics.get("estimators", {}).values()):
-        out.append(metric_bars(data, "truth"))
-    out += [nis_figure(data), streams_figure(data)]
+    with fewer_collections():
+        out = [xy_overlay(data), corner_zoom(data), fk_rpd_tracker(data), iso_detail(data),
+               errors_over_time(data, "tracker")]
+        if "truth" in data.traces:
+            out.append(errors_over_time(data, "truth"))
+        out.append(metric_bars(data, str(data.metrics.get("reference", "tracker"))))
+        if any(isinstance(e.get("truth"), dict) for e in data.metrics.get("estimators", {}).values()):
+            out.append(metric_bars(data, "truth"))
+        out += [nis_figure(data), streams_figure(data)]
     return out
