@@ -23,8 +23,10 @@ Floors: ``figure_floor_cpu_s`` draws the same figures (the same sizes and axes g
 and encodes them the same way: what matplotlib's axes, ticks, labels and the PNG cost before
 a single line is drawn. ``figure_floor_reused_cpu_s`` is the same on reused figures: what a
 warm run still pays before its data (drawing the ticks' labels and lines, the PNG encoding).
-Sizes: ``run_page_kb`` is index.html (every figure embedded; goal 600 KB), beside the
-figures' PNG bytes and the recording.
+Sizes: ``run_page_kb`` is index.html alone and ``run_page_with_figures_kb`` what a browser
+loads for it (index.html and the figures/*.png it shows; goal 600 KB); the self-contained
+page (``--self-contained``, figures embedded) is the same-run baseline; the recording is
+the one ``fusionctl view`` makes on request.
 """
 
 from __future__ import annotations
@@ -111,7 +113,7 @@ def _parts_cpu(run_dir: Path, repeats: int) -> dict:
             run_figures.run_figures(data)     # the pool filled: what every later run finds
             _, draw = _best(lambda: run_figures.run_figures(data), repeats)
             _, rrd = _best(lambda: recording.run_recording(data), repeats)
-            _, html = _best(lambda: render.render_run(data, figs, recording_name="recording.rrd"), repeats)
+            _, html = _best(lambda: render.render_run(data, figs, recording=None), repeats)
 
     def empty_figures(make):
         @drawing.report_style
@@ -138,10 +140,16 @@ PAPER_ESTIMATORS = ("rpd", "fk-nominal", "fk-calibrated", "complementary", "ekf-
 
 
 def _report_kb(run_dir: Path) -> dict:
-    """KB of a rendered run report's page (index.html) and recording.rrd."""
+    """KB of a rendered run report: index.html, with the figures it shows, and the recording
+    (made on request, as ``fusionctl view`` does)."""
+    from fusionctl.stages.report import run_recording_file
+
     report = run_dir / "report"
-    return {"page_kb": round((report / "index.html").stat().st_size / 1e3, 1),
-            "recording_kb": round((report / "recording.rrd").stat().st_size / 1e3, 1)}
+    page = (report / "index.html").stat().st_size
+    pngs = sum(f.stat().st_size for f in (report / "figures").glob("*.png"))
+    rrd, _ = run_recording_file(run_dir)
+    return {"page_kb": round(page / 1e3, 1), "page_with_figures_kb": round((page + pngs) / 1e3, 1),
+            "recording_kb": round(rrd.stat().st_size / 1e3, 1)}
 
 
 def run(quick: bool = False) -> dict:
@@ -199,7 +207,8 @@ def run(quick: bool = False) -> dict:
         parts = _parts_cpu(one, repeats)
         page_bytes = (one / "report" / "index.html").stat().st_size
         pngs = sum(f.stat().st_size for f in (one / "report" / "figures").glob("*.png"))
-        rrd = (one / "report" / "recording.rrd").stat().st_size
+        embedded = report_run(one, self_contained=True).stat().st_size
+        rrd = _report_kb(one)["recording_kb"] * 1e3
     figures = {
         "run_report_first_s": round(first, 3),
         "run_report_s": round(warm, 3),
@@ -221,9 +230,11 @@ def run(quick: bool = False) -> dict:
         "paper_warm_per_run_cpu_s (goal 1 CPU-s)": round(paper_warm, 3),
         "paper_warm_vs_batch_warm (3 estimators)": round(paper_warm / reuse_warm, 2) if reuse_warm > 0 else None,
         **{f"paper_{k}_{path}": v[k] for path, v in paper_sizes.items()
-           for k in ("page_kb", "recording_kb")},
+           for k in ("page_kb", "page_with_figures_kb", "recording_kb")},
         "run_page_kb": round(page_bytes / 1e3, 1),
-        "run_page_vs_target_600kb": round(page_bytes / 600e3, 2),
+        "run_page_with_figures_kb": round((page_bytes + pngs) / 1e3, 1),
+        "run_page_self_contained_kb (baseline: figures embedded)": round(embedded / 1e3, 1),
+        "run_page_with_figures_vs_target_600kb": round((page_bytes + pngs) / 600e3, 2),
         "run_figures_png_kb": round(pngs / 1e3, 1),
         "run_recording_kb": round(rrd / 1e3, 1),
         "run_duration_s": round(run_s, 1),

@@ -76,6 +76,10 @@ class ReportSpec:
 
     runs: bool = field(default=True, metadata={"doc": "render <run>/report/index.html for every run"})
     campaign: bool = field(default=True, metadata={"doc": "render <root>/report/index.html"})
+    recordings: bool = field(default=False, metadata={
+        "doc": "write each run report's rerun recording (else `fusionctl view RUN` makes it on first use)"})
+    self_contained: bool = field(default=False, metadata={
+        "doc": "embed the figures in each page instead of figures/*.png beside it"})
 
 
 @dataclass(frozen=True)

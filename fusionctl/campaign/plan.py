@@ -78,6 +78,8 @@ def plan_graph(pipe: Pipeline, root: Path, runs: list[RunPlan], stages: StageFun
         raise ConfigError("the campaign has no run to score (every run is a calibration run)", file=pipe.file,
                           key="runs")
     need_fit = pipe.uses_fit() or pipe.calibration == FIT
+    page = {"self_contained": pipe.report.self_contained}           # the report options, as stage kwargs
+    run_page = page | {"recording": pipe.report.recordings}
     mode = pipe.registration.mode
     if (need_fit or mode == "calibration-run") and not refs:
         what = 'calibration = "fit"' if need_fit else 'registration mode "calibration-run"'
@@ -207,13 +209,13 @@ def plan_graph(pipe: Pipeline, root: Path, runs: list[RunPlan], stages: StageFun
                           remove_on_failure=("evaluation/metrics.json",)))
         if pipe.report.runs:
             nodes.append(Node(id=node_id(r.name, "report"), stage="report", base=r.dir, run=r.name,
-                              func=stages.report_run, config={}, deps=(node_id(r.name, "evaluate"),),
-                              kwargs={"run_dir": str(r.dir)}, outputs=("report",)))
+                              func=stages.report_run, config=run_page, deps=(node_id(r.name, "evaluate"),),
+                              kwargs={"run_dir": str(r.dir), **run_page}, outputs=("report",)))
     if pipe.report.campaign:
         last = [n.id for n in nodes if n.stage in ("evaluate", "report")]
         nodes.append(Node(id=node_id(CAMPAIGN, "campaign-report"), stage="campaign-report", base=root,
-                          func=stages.report_campaign, config={}, deps=tuple(last), soft=frozenset(last),
-                          kwargs={"root": str(root)}, outputs=("report",)))
+                          func=stages.report_campaign, config=page, deps=tuple(last), soft=frozenset(last),
+                          kwargs={"root": str(root), **page}, outputs=("report",)))
     return critical_path_first(nodes) if prioritise else nodes
 
 

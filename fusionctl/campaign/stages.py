@@ -122,17 +122,17 @@ def evaluate(*, run_dir: str, mode: str, source: str = "rpd", registration: str 
     return {}
 
 
-def report_run(*, run_dir: str) -> dict[str, Any]:
+def report_run(*, run_dir: str, recording: bool = False, self_contained: bool = False) -> dict[str, Any]:
     from fusionctl.stages.report import report_run as _report_run
 
-    return {"file": str(_report_run(run_dir))}
+    return {"file": str(_report_run(run_dir, recording=recording, self_contained=self_contained))}
 
 
-def report_campaign(*, root: str) -> dict[str, Any]:
+def report_campaign(*, root: str, self_contained: bool = False) -> dict[str, Any]:
     from fusionctl.stages.report import report_campaign as _report_campaign
 
     # Run reports are stages of their own in the campaign graph.
-    return {"file": str(_report_campaign(root, runs="none"))}
+    return {"file": str(_report_campaign(root, runs="none", self_contained=self_contained))}
 
 
 def file_slug(name: str) -> str:

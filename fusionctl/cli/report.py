@@ -17,10 +17,17 @@ from fusionctl.cli._progress import report_progress
 @click.option("--runs", type=click.Choice(["stale", "all", "none"]), default="stale", show_default=True,
               help="For a campaign: render the run reports that are missing or older than their inputs "
                    "(stale), every run report (all), or only the campaign page (none).")
+@click.option("--recording", is_flag=True,
+              help="Also write each run report's rerun recording (report/recording.rrd); without it, "
+                   "`fusionctl view RUN` makes the recording on first use.")
+@click.option("--self-contained", is_flag=True,
+              help="Embed the figures in index.html (one file to mail or move; a third larger) "
+                   "instead of showing figures/*.png beside it.")
 @jobs_option
 @json_option('{"pages": [index.html written], "failed": [{"path", "error"}], "skipped": [plain files]}.')
-def command(paths: tuple[Path, ...], runs: str, jobs: int | None, as_json: bool) -> None:
-    """Render <run>/report/ (index.html, figures/, recording.rrd) for each run directory, or
+def command(paths: tuple[Path, ...], runs: str, recording: bool, self_contained: bool, jobs: int | None,
+            as_json: bool) -> None:
+    """Render <run>/report/ (index.html and the figures/ it shows) for each run directory, or
     <campaign>/report/index.html for a campaign folder; prints each page written.
 
     Plain files among PATHS (e.g. a shell glob catching campaign.json) are skipped. For a
@@ -30,6 +37,7 @@ def command(paths: tuple[Path, ...], runs: str, jobs: int | None, as_json: bool)
     Example:
       fusionctl report runs/triangle_f150_r01
       fusionctl report my-campaign --runs all -j 2
+      fusionctl report runs/triangle_f150_r01 --recording --self-contained
     """
     from fusionctl.errors import ConfigError, FusionError, ReportError
     from fusionctl.stages.report import report
@@ -44,7 +52,8 @@ def command(paths: tuple[Path, ...], runs: str, jobs: int | None, as_json: bool)
     pages, failed = [], []
     for folder in folders:
         try:
-            page = report(folder, runs=runs, jobs=resolve_jobs(jobs), progress=report_progress())
+            page = report(folder, runs=runs, jobs=resolve_jobs(jobs), progress=report_progress(),
+                          recording=recording, self_contained=self_contained)
         except FusionError as exc:
             if len(folders) == 1:
                 raise

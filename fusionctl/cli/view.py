@@ -27,8 +27,10 @@ def command(target: Path, print_command: bool, web: bool, port: int | None, open
             as_json: bool) -> None:
     """Open TARGET's report/recording.rrd (a run folder, or an .rrd file) in the rerun viewer.
 
-    The desktop viewer needs a display; without one, --web serves rerun's web viewer locally
-    (open the printed URL in a browser). Run `fusionctl report` first.
+    For a run folder, the recording is made from the run's data first when it is missing or
+    older than the run's inputs (the run must be evaluated). The desktop viewer needs a
+    display; without one, --web serves rerun's web viewer locally (open the printed URL in
+    a browser).
 
     \b
     Example:
@@ -39,6 +41,12 @@ def command(target: Path, print_command: bool, web: bool, port: int | None, open
 
     from fusionctl.report.viewer import find_recording, open_viewer, serve_web, viewer_command
 
+    if (target / "run.toml").is_file():
+        from fusionctl.stages.report import run_recording_file
+
+        rrd, made = run_recording_file(target)
+        if made:
+            click.echo(f"made {rrd}", err=True)
     if web:
         url, uri = serve_web(target, port=port, open_browser=open_browser)
         if as_json:

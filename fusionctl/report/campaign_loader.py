@@ -124,9 +124,10 @@ def _failed_stages(doc: Any) -> list[dict[str, Any]]:
     return out
 
 
-def report_is_stale(d: Path) -> bool:
-    """True when run folder ``d`` has no report/index.html or one older than any of its inputs."""
-    index = d / "report" / "index.html"
+def report_is_stale(d: Path, product: Path | None = None) -> bool:
+    """True when run folder ``d`` has no ``product`` (default: report/index.html) or one older
+    than any of the run's inputs."""
+    index = d / "report" / "index.html" if product is None else product
     if not index.is_file():
         return True
     built = index.stat().st_mtime

@@ -374,8 +374,11 @@ def _run_fields(data: RunData) -> list[tuple[str, str]]:
     return rows
 
 
-def render_run(data: RunData, figures: list, *, recording_name: str | None) -> str:
-    """The run report's index.html."""
+def render_run(data: RunData, figures: list, *, recording: str | None, embed: bool = False,
+               recorded: bool = True) -> str:
+    """The run report's index.html: figures from figures/<id>.png, or ``embed``ded as data
+    URIs; ``recording`` is the recording's file name beside the page (None: none written;
+    ``recorded`` says whether one was asked for, else the page says how to make it)."""
     tables = _metrics_tables(data)
     assoc = data.metrics.get("association") if isinstance(data.metrics.get("association"), dict) else None
     ctx = {
@@ -387,7 +390,8 @@ def render_run(data: RunData, figures: list, *, recording_name: str | None) -> s
         "registration": _registration(data), "association": assoc, "nis": _nis_rows(data),
         "figures": figures, "estimators": _estimators(data), "sources": data.sources,
         "stage_versions": sorted(data.stage_versions.items()),
-        "missing": data.missing, "warnings": data.warnings, "recording": recording_name,
+        "missing": data.missing, "warnings": data.warnings, "recording": recording,
+        "recorded": recorded, "embed": embed,
         "rerun_version": _rerun_version(), "run_dir": str(data.root.resolve()),
         "reference": str(data.metrics.get("reference", "tracker")),
     }
@@ -467,7 +471,7 @@ def paper_tables(comparison: list[dict]) -> list[dict]:
 
 
 def render_campaign(camp, agg, figures: list, *, attribution: list | None = None,
-                    comparison: list | None = None) -> str:
+                    comparison: list | None = None, embed: bool = False) -> str:
     """The campaign report's index.html."""
     report_dir = camp.root / "report"
     refs = ["tracker"] + (["truth"] if any(g.stats.get("truth") for g in agg.groups) else [])
@@ -530,7 +534,7 @@ def render_campaign(camp, agg, figures: list, *, attribution: list | None = None
         "overview": next((f for f in figures if f.id == "overview"), None),
         "root": str(camp.root.resolve()), "fmt_stat_um": fmt_stat_um,
         "gain_tables": attribution_tables(attribution or []), "paper_tables": paper_tables(comparison or []),
-        "sweep_figures": [f for f in figures if f.id.startswith("sweep_")],
+        "sweep_figures": [f for f in figures if f.id.startswith("sweep_")], "embed": embed,
     }
     return env().get_template("campaign.html.j2").render(**ctx)
 
@@ -544,7 +548,8 @@ def _iso_stat(k: str, st) -> str:
     return text + (f" ± {st.std * scale:.2f}" if st.std is not None else "")
 
 
-def render_sweep(doc: dict, series: list, figures: list, points: list[dict], root: Path) -> str:
+def render_sweep(doc: dict, series: list, figures: list, points: list[dict], root: Path, *,
+                 embed: bool = False) -> str:
     """The sweep report's index.html: the figures of ``series`` and a table per swept key."""
     tables = []
     for ser in series:
@@ -565,5 +570,6 @@ def render_sweep(doc: dict, series: list, figures: list, points: list[dict], roo
            "root": str(root.resolve()), "matrix": doc.get("matrix"), "parameters": doc.get("parameters", []),
            "points": points, "figures": figures, "tables": tables,
            "metric": series[0].metric.removesuffix("_m").upper() + " (3-D)" if series else "RMSE (3-D)",
-           "reference": series[0].reference if series else "truth", "realism": doc.get("realism") or "see the pipeline"}
+           "reference": series[0].reference if series else "truth", "realism": doc.get("realism") or "see the pipeline",
+           "embed": embed}
     return env().get_template("sweep.html.j2").render(**ctx)

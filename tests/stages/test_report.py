@@ -17,6 +17,7 @@ from tests.support.slow import slow_setup
 from click.testing import CliRunner
 
 from fusionctl.cli import cli
+from fusionctl.errors import ReportError
 from fusionctl.report import aggregate as agg_mod
 from fusionctl.report import analysis
 from fusionctl.report.render import fmt_pct, fmt_um
@@ -260,25 +261,72 @@ def test_run_report_files_and_metrics_table(runs):
     # improvement over RPD: the table's EKF RMSE x change is 100 (rpd - ekf) / rpd
     r, e = (metrics["estimators"][n]["axes"]["x"]["rmse_m"] for n in ("rpd", "ekf"))
     assert f"{100 * (r - e) / r:+.1f} %" in html
-    # figures: inline, decodable PNGs, also written beside the page
+    # figures: decodable PNGs in figures/ beside the page, which shows them by relative path
     from PIL import Image
-    import base64
     import io
 
     imgs = parse(html).imgs
     assert len(imgs) >= 8
     for src in imgs:
-        assert src.startswith("data:image/png;base64,")
-        im = Image.open(io.BytesIO(base64.b64decode(src.split(",", 1)[1])))
+        assert src.startswith("figures/") and src.endswith(".png"), src
+        im = Image.open(io.BytesIO((index.parent / src).read_bytes()))
         assert im.width > 300 and im.height > 200
     pngs = sorted(p.name for p in (tri / "report" / "figures").glob("*.png"))
     assert {"xy.png", "corner.png", "fk_rpd.png", "errors_tracker.png", "errors_truth.png", "bars_tracker.png",
             "nis.png", "streams.png"} <= set(pngs)
-    # a self-contained page: no external reference of any kind
+    assert sorted(src.removeprefix("figures/") for src in imgs) == pngs     # every file shown, nothing else
+    # no external reference of any kind; the CSP allows the page's own images and nothing else
     assert "http://" not in html and "https://" not in html and "<script" not in html
-    assert 'img-src data:' in html                               # the CSP forbids everything else
-    assert (tri / "report" / "recording.rrd").is_file()
+    assert "img-src 'self' file: data:;" in html
+    # the recording is made on request (fusionctl view), and the page says how
+    assert not (tri / "report" / "recording.rrd").exists()
+    assert "fusionctl view" in html and "report --recording" in html
     assert not list((tri).glob(".tmp-*"))
+
+
+def test_self_contained_run_report_embeds_the_same_figures(runs, tmp_path):
+    import base64
+    import shutil as sh
+
+    tri = runs["tri"]
+    copy = tmp_path / "tri"
+    sh.copytree(tri, copy, ignore=sh.ignore_patterns("report"))
+    index = report_run(copy, self_contained=True, recording=True)
+    html = index.read_text(encoding="utf-8")
+    imgs = parse(html).imgs
+    embedded = sorted(base64.b64decode(src.removeprefix("data:image/png;base64,")) for src in imgs)
+    beside = sorted(p.read_bytes() for p in (tri / "report" / "figures").glob("*.png"))
+    assert all(src.startswith("data:image/png;base64,") for src in imgs)
+    assert embedded == beside                                  # the same PNGs, byte for byte
+    assert not (copy / "report" / "figures").exists()          # nothing beside the page but the recording
+    assert sorted(p.name for p in (copy / "report").iterdir()) == ["index.html", "recording.rrd"]
+    assert '<a href="recording.rrd">recording.rrd</a>' in html
+    # embedding costs base64's third on top of the PNGs; the default page is text only
+    default = (tri / "report" / "index.html").stat().st_size
+    assert index.stat().st_size > default + sum(map(len, beside)) * 4 / 3 * 0.99
+
+
+def test_recording_is_made_on_request_and_again_when_stale(runs, tmp_path):
+    import os
+    import shutil as sh
+
+    from fusionctl.stages.report import run_recording_file
+
+    run = tmp_path / "tri"
+    sh.copytree(runs["tri"], run)
+    rrd, made = run_recording_file(run)
+    assert made and rrd == run / "report" / "recording.rrd" and rrd.stat().st_size > 10_000
+    assert (run / "report" / "index.html").read_bytes() == (runs["tri"] / "report" / "index.html").read_bytes()
+    assert run_recording_file(run) == (rrd, False)             # up to date: kept
+    metrics = run / "evaluation" / "metrics.json"
+    later = rrd.stat().st_mtime + 5
+    os.utime(metrics, (later, later))                          # the run was evaluated again
+    assert run_recording_file(run) == (rrd, True)
+    (run / "evaluation" / "metrics.json").unlink()
+    (run / "report" / "recording.rrd").unlink()
+    with pytest.raises(ReportError, match="fusionctl evaluate"):
+        run_recording_file(run)
+    assert not (run / "report" / "recording.rrd").exists()
 
 
 def test_timing_and_registration_sections(runs):
@@ -321,8 +369,12 @@ def test_tracker_reference_and_chain_are_right(runs):
     np.testing.assert_allclose(frames[k, 0], [0, 0, 0], atol=1e-12)
 
 
-def test_recording_verifies_and_holds_the_layout(runs):
-    rrd = runs["tri"] / "report" / "recording.rrd"
+def test_recording_verifies_and_holds_the_layout(runs, tmp_path):
+    from fusionctl.stages.report import run_recording_file
+
+    run = tmp_path / "tri"
+    shutil.copytree(runs["tri"], run)
+    rrd, _ = run_recording_file(run)
     rerun = shutil.which("rerun")
     if rerun is None:
         pytest.skip("the rerun CLI is not on PATH")
@@ -484,11 +536,13 @@ def test_cli_report_run_and_detection(tmp_path):
 
 
 def test_cli_view(runs, monkeypatch, tmp_path):
-    tri = runs["tri"]
-    res = CliRunner().invoke(cli, ["view", "--print-command", str(tri)])
+    tri = tmp_path / "tri"
+    shutil.copytree(runs["tri"], tri)
+    res = CliRunner().invoke(cli, ["view", "--print-command", str(tri)])   # makes the recording first
     assert res.exit_code == 0, res.output
-    assert res.output.strip().endswith(str(tri / "report" / "recording.rrd"))
-    assert "rerun" in res.output.split()[0]
+    assert f"made {tri / 'report' / 'recording.rrd'}" in res.stderr
+    assert res.stdout.strip().endswith(str(tri / "report" / "recording.rrd"))
+    assert "rerun" in res.stdout.split()[0]
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     res = CliRunner().invoke(cli, ["view", str(tri)])
@@ -505,9 +559,12 @@ def test_cli_view(runs, monkeypatch, tmp_path):
     res = CliRunner().invoke(cli, ["view", str(tri)])
     assert res.exit_code == 0, res.output
     assert calls and calls[0][-1] == str(tri / "report" / "recording.rrd")
-    fresh = write_synthetic_run(tmp_path / "unreported", estimators=("rpd",), seed=9)
+    assert "made" not in res.stderr                            # the recording was up to date
+    fresh = write_synthetic_run(tmp_path / "unevaluated", estimators=("rpd",), seed=9)
+    (fresh / "evaluation" / "metrics.json").unlink()
     res = CliRunner().invoke(cli, ["view", str(fresh)])
-    assert res.exit_code == 1 and "fusionctl report" in res.output
+    assert res.exit_code == 1 and "fusionctl evaluate" in res.output
+    assert not (fresh / "report").exists()
 
 
 def test_fig6_draws_fk_estimates_under_any_label(tmp_path):

@@ -141,7 +141,7 @@ def fake_evaluate(*, run_dir, mode, source="rpd", registration=None, estimators=
     return {}
 
 
-def fake_report_run(*, run_dir) -> dict:
+def fake_report_run(*, run_dir, recording=False, self_contained=False) -> dict:
     rd = Path(run_dir)
     _log("report", rd.name)
     metrics = (rd / "evaluation" / "metrics.json").read_text()
@@ -149,7 +149,7 @@ def fake_report_run(*, run_dir) -> dict:
     return {"file": str(rd / "report" / "index.html")}
 
 
-def fake_report_campaign(*, root) -> dict:
+def fake_report_campaign(*, root, self_contained=False) -> dict:
     _log("campaign-report", Path(root).name)
     summary = json.loads((Path(root) / "campaign-summary.json").read_text())
     lines = [f"{name}: {r['status']}" for name, r in sorted(summary["runs"].items())]
