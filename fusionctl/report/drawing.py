@@ -239,7 +239,7 @@ def bar_panel(ax, names, labels, axes_names, values, spread=None, points=None) -
                 text = f"{val:.0f}" if val >= 10 else f"{val:.1f}"
                 ax.annotate(text + (" ↑" if cut[i] else ""), (b.get_x() + b.get_width() / 2, hi),
                             textcoords="offset points", xytext=(0, 2), ha="center", fontsize=6.5,
-                            fontweight="bold" if cut[i] else "normal")
+                            fontweight="bold" if cut[i] else "normal", annotation_clip=False)
                 top = max(top, hi)
     ax.set_xticks(np.arange(len(axes_names)), [a if a != "3d" else "3-D" for a in axes_names])
     ax.set_ylim(0, top * 1.15 if top > 0 else 1)
