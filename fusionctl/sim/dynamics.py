@@ -12,9 +12,10 @@ Link side (JointConfig), the two-mass flexible joint of Spong (1987):
 
     M(q_l) q_l'' + C(q_l, q_l') q_l' + G(q_l) = K (q_m - q_l) + D (q_m' - q_l'),
 
-integrated with Pinocchio's ABA on the TRUE model (tool mass included) by symplectic Euler
-at >= 2 kHz, starting from static equilibrium K (q_m - q_l) = G(q_l) (gravity deflection).
-The encoders measure q_m; q_m - q_l is the deflection they do not see.
+integrated with Pinocchio's ABA (compiled with its bits: ``fusionctl.sim.articulated``) on the
+TRUE model (tool mass included) by symplectic Euler at >= 2 kHz, starting from static
+equilibrium K (q_m - q_l) = G(q_l) (gravity deflection). The encoders measure q_m; q_m - q_l
+is the deflection they do not see.
 """
 
 from __future__ import annotations
@@ -23,11 +24,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pinocchio as pin
 from scipy import linalg, signal
 from scipy.interpolate import CubicSpline
 
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
+import fusionctl.sim.articulated as articulated
 import fusionctl.sim.chain as chain
 import fusionctl.sim.stepping as stepping
 from fusionctl.sim.controller import CONTROL_RATE_HZ
@@ -146,19 +147,16 @@ def simulate_joints(true_kin: RobotKinematics, t_ctrl: np.ndarray, q_cmd: np.nda
 def link_loop_linear(model, data, q0: np.ndarray, drive: np.ndarray, K: np.ndarray, D: np.ndarray,
                      h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Symplectic Euler of M(q) q'' + C q' + G = drive - K q - D q' from (q0, 0): v from
-    a(q_k, v_k), then q from the new v. (q_l, v_l, a_l) on every step. The arithmetic around
-    ABA is one compiled call per step (``fusionctl.sim.stepping``), q, v, tau updated in place."""
+    a(q_k, v_k), then q from the new v. (q_l, v_l, a_l) on every step. All steps in one compiled
+    call (``fusionctl.sim.stepping``: Pinocchio's ABA, bit for bit, and the arithmetic around
+    it); ``data`` is not used (the interface of ``fusionctl.sim.reference``'s loop)."""
     n = len(drive)
     out = np.empty((3, n, 6))
-    state = np.zeros((3, 6))                 # rows q, v, tau: updated in place by the compiled step
+    state = np.zeros((3, 6))                 # rows q, v, tau: updated in place by the compiled loop
     state[0] = q0
-    q, v, tau = state                        # views handed to ABA
     drive = np.ascontiguousarray(drive, dtype=float)
     KD = np.ascontiguousarray(np.vstack([K, D]), dtype=float)
-    stepping.linear_torque(0, drive, KD, state)
-    aba, step = pin.aba, stepping.linear_step
-    for k in range(n):
-        step(k, aba(model, data, q, v, tau), h, drive, KD, state, out)
+    stepping.linear_loop(h, drive, KD, state, out, *articulated.chain_dynamics(model), *articulated.aba_work(6))
     ql, vl, al = out
     return ql, vl, al
 
@@ -166,22 +164,18 @@ def link_loop_linear(model, data, q0: np.ndarray, drive: np.ndarray, K: np.ndarr
 def link_loop_gear(model, data, q0: np.ndarray, qo: np.ndarray, vo: np.ndarray, gear: GearModel, D: np.ndarray,
                    h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The same through the harmonic drive: per step d = q_o - q_l, z = dahl_step(z, d - d_prev),
-    torque = spring(d) + T_h z + D (v_o - v), a = ABA, then symplectic Euler; all but ABA in one
+    torque = spring(d) + T_h z + D (v_o - v), a = ABA, then symplectic Euler; all steps in one
     compiled call. (q_l, v_l, a_l, torque) on every step."""
     n = len(qo)
     drive = np.ascontiguousarray(np.stack([qo, vo]), dtype=float)   # q_o, v_o
     state = np.zeros((5, 6))                 # rows q, v, z, d_prev, torque: updated in place
     state[0] = q0
     state[3] = drive[0, 0] - state[0]
-    q, v, torque = state[0], state[1], state[4]   # views handed to ABA
     P = np.ascontiguousarray(np.vstack([gear.K1, gear.K2, gear.K3, gear.T1, gear.T2, gear.d1, gear.d2,
                                         gear.hysteresis_torque, D]), dtype=float)
     out = np.empty((4, n, 6))
-    sigma = float(gear.hysteresis_sigma)
-    stepping.gear_torque(0, drive, state, P, sigma)
-    aba, step = pin.aba, stepping.gear_step
-    for k in range(n):
-        step(k, aba(model, data, q, v, torque), h, drive, state, P, sigma, out)
+    stepping.gear_loop(h, drive, state, P, float(gear.hysteresis_sigma), out, *articulated.chain_dynamics(model),
+                       *articulated.aba_work(6))
     ql, vl, al, tau = out
     return ql, vl, al, tau
 

@@ -1,19 +1,20 @@
-"""Compiled (numba) arithmetic of one integration step of the flexible joints.
+"""Compiled (numba) integration of the flexible joints: the whole loop in one call.
 
-The link dynamics are integrated by symplectic Euler around Pinocchio's ABA, one call per step
-(``fusionctl.sim.dynamics``). ABA itself cannot run inside numba, but everything around it
-can: the spring-damper torque, the Dahl hysteresis state, storing the states and the Euler
-update. Done with numpy on 6-vectors, that was about fifteen small-array operations per step
-(10-25 us), several times the ABA call (about 3 us); here it is one compiled call.
+The link dynamics are integrated by symplectic Euler around ABA (``fusionctl.sim.dynamics``).
+Per step: the spring-damper torque, the Dahl hysteresis state, ABA, storing the states and
+the Euler update. Done with numpy on 6-vectors around ``pinocchio.aba``, that was about
+fifteen small-array operations (10-25 us) and a Python call of ABA (about 3 us) per step;
+``linear_loop`` and ``gear_loop`` run all steps in compiled code, ABA being
+``fusionctl.sim.articulated.aba_into`` (Pinocchio's ABA, bit for bit).
 
 Every function computes exactly the expression the numpy code computed, element by element in
 the same order (IEEE double, no fastmath, so no reassociation and no fused multiply-add): the
 states are bit-identical to the numpy loop's, which tests/stages/test_simulate.py checks
 against the reference loop kept there.
 
-The states travel packed (``state``: q, v, ... as rows of one array; the drive as one array):
-numba unboxes every array argument on each call, about 0.1 us each, so seven arguments per
-step instead of twelve to fourteen.
+The states travel packed (``state``: q, v, ... as rows of one array; the drive as one array),
+as they did when each step was a call from Python (numba unboxes every array argument on
+each call from Python, about 0.1 us each).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from fusionctl.core.filters.ekf_compiled import compiled as _compiled
+from fusionctl.sim.articulated import aba_into
 
 @_compiled
 def _sign(x: float) -> float:
@@ -91,3 +93,35 @@ def gear_step(k: int, a: np.ndarray, h: float, drive: np.ndarray, state: np.ndar
         state[0, i] = state[0, i] + h * state[1, i]
     if k + 1 < drive.shape[1]:
         gear_torque(k + 1, drive, state, P, sigma)
+
+
+@_compiled
+def linear_loop(h: float, drive: np.ndarray, KD: np.ndarray, state: np.ndarray, out: np.ndarray,
+                joint_placements: np.ndarray, parents: np.ndarray, inertias: np.ndarray, inertia_matrices: np.ndarray,
+                armature: np.ndarray, minus_gravity: np.ndarray, local: np.ndarray, vel: np.ndarray, acc: np.ndarray,
+                force: np.ndarray, momentum: np.ndarray, inertia: np.ndarray, udinv: np.ndarray, scalars: np.ndarray,
+                res: np.ndarray, small: np.ndarray) -> None:
+    """All steps of the linear spring-damper joints: ``linear_torque(0)``, then per step k ABA
+    (``aba_into``, the chain's constants and scratch arrays after ``out``) and ``linear_step``."""
+    a = np.empty(state.shape[1])
+    linear_torque(0, drive, KD, state)
+    for k in range(drive.shape[0]):
+        aba_into(state[0], state[1], state[2], joint_placements, parents, inertias, inertia_matrices, armature,
+                 minus_gravity, local, vel, acc, force, momentum, inertia, udinv, scalars, res, small, a)
+        linear_step(k, a, h, drive, KD, state, out)
+
+
+@_compiled
+def gear_loop(h: float, drive: np.ndarray, state: np.ndarray, P: np.ndarray, sigma: float, out: np.ndarray,
+              joint_placements: np.ndarray, parents: np.ndarray, inertias: np.ndarray, inertia_matrices: np.ndarray,
+              armature: np.ndarray, minus_gravity: np.ndarray, local: np.ndarray, vel: np.ndarray, acc: np.ndarray,
+              force: np.ndarray, momentum: np.ndarray, inertia: np.ndarray, udinv: np.ndarray, scalars: np.ndarray,
+              res: np.ndarray, small: np.ndarray) -> None:
+    """All steps through the harmonic drive: ``gear_torque(0)``, then per step k ABA and
+    ``gear_step`` (arguments as ``linear_loop``'s)."""
+    a = np.empty(state.shape[1])
+    gear_torque(0, drive, state, P, sigma)
+    for k in range(drive.shape[1]):
+        aba_into(state[0], state[1], state[4], joint_placements, parents, inertias, inertia_matrices, armature,
+                 minus_gravity, local, vel, acc, force, momentum, inertia, udinv, scalars, res, small, a)
+        gear_step(k, a, h, drive, state, P, sigma, out)
