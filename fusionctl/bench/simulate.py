@@ -6,22 +6,24 @@ paper pipeline's default) and matched, and normalises to a 6 s recording (the ro
 span). Same-run baselines, interleaved with the measured runs so both see the same load:
 ``before``: ``simulate_run(reference=True)``, the numpy loops and per-value writers this
 change replaced (fusionctl.sim.reference), its bytes checked identical to the fast run's;
-``floor``: what the run cannot avoid while its outputs stay byte-identical, timed bare: the
-Pinocchio ABA call per integration step (from Python: the integration is sequential and ABA is
-not reimplemented), one pass of the compiled chain kinematics over the 2 kHz samples
+``floor``: what the run cannot avoid while its outputs stay byte-identical, timed bare: one
+pass of the compiled ABA (``fusionctl.sim.articulated``: Pinocchio's ABA, bit for bit) over as
+many states as the integration has steps, one pass of the compiled chain kinematics over the
+2 kHz samples
 (``fusionctl.sim.chain``: Pinocchio's placements, frame velocities and accelerations and, with
 held-out structure, RNEA's joint forces, bit for bit) and the bulk formatting of as many RTDE
 floats (``rtde_python_repr`` is ``repr`` of them, what the format is defined by). The bare
-Pinocchio calls the kinematics made before (forwardKinematics and RNEA per sample) are timed
-too (``kinematics_vs_pinocchio_calls``: the kinematics stage, structural model and IMU products
-included, over them). ``*_vs_bare_*``: a stage over its floor. CPU
+Pinocchio calls the dynamics and kinematics made before (ABA per integration step,
+forwardKinematics and RNEA per sample, from Python) are timed too (``dynamics_vs_pinocchio_aba_calls``,
+``kinematics_vs_pinocchio_calls``: the stage, everything around included, over them). ``*_vs_bare_*``: a stage over its floor. CPU
 seconds (``process_time``), medians of repetitions; the machine is shared, so read the ratios.
-The first run of a process also pays numba's import and start-up (compiled stepping and chain
-kinematics): reported apart, from a fresh process, once per worker.
+The first run of a process also pays numba's import and start-up (compiled stepping, chain
+kinematics and integration loop): reported apart, from a fresh process, once per worker.
 
 Part 2 (``campaign_*``): ``simulate_campaign`` with two workers (quick: one run of each path),
 per-run CPU seconds and the per-stage split; baseline in the same process: the bare cost of the
-Pinocchio ABA calls the integration makes (``dynamics_vs_bare_aba``). Nothing is asserted.
+compiled ABA over as many states as the integration has steps (``dynamics_vs_bare_aba``).
+Nothing is asserted.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ import numpy as np
 import pinocchio as pin
 
 from fusionctl.sim import load_simulate_spec, parse_simulate, select_runs, simulate_campaign, simulate_run
-from fusionctl.sim import chain, controller, dynamics, writers
+from fusionctl.sim import articulated, chain, controller, dynamics, writers
 from fusionctl.sim.campaign import MARGIN_S, campaign_world, run_world
 from fusionctl.sim.controller import CONTROL_RATE_HZ
 from fusionctl.sim.dynamics import substeps_for
@@ -51,16 +53,22 @@ GOAL_S_PER_6S = 0.5
 STAGES = ("plan", "dynamics", "kinematics", "sensors", "writing")
 
 
+def _compiled_aba_seconds(model, q: np.ndarray, v: np.ndarray, tau: np.ndarray, n_steps: int) -> float:
+    """CPU seconds of the compiled ABA (``fusionctl.sim.articulated``) over ``n_steps`` copies of
+    the state (q, v, tau), the inputs laid out beforehand."""
+    qvt = np.ascontiguousarray(np.repeat(np.stack([q, v, tau])[None], n_steps, axis=0))
+    consts, work, ddq = articulated.chain_dynamics(model), articulated.aba_work(len(q)), np.empty((n_steps, len(q)))
+    t0 = time.process_time()
+    articulated.aba_batch(qvt, *consts, *work, ddq)
+    return time.process_time() - t0
+
+
 def _bare_aba_seconds(spec, n_steps: int) -> float:
+    """The compiled ABA's CPU seconds for ``n_steps`` steps, from a pass over 20 000 states."""
     kin = campaign_world(spec).true_kinematics()
     q = np.array(spec.path.home_q_rad)
-    v = np.zeros(6)
-    tau = kin.gravity_torque(q)
     m = 20000
-    t0 = time.process_time()
-    for _ in range(m):
-        pin.aba(kin.model, kin.data, q, v, tau)
-    return (time.process_time() - t0) / m * n_steps
+    return _compiled_aba_seconds(kin.model, q, np.zeros(6), kin.gravity_torque(q), m) / m * n_steps
 
 
 def _digest(folder: Path) -> str:
@@ -97,6 +105,7 @@ def _floors(spec, run) -> dict[str, float]:
         for _ in range(n_dense):
             rnea(model, data, q, v, a)
     t2 = time.process_time()
+    t_aba = _compiled_aba_seconds(model, q, v, tau, n_steps)
     frames = [kin.frame_id(f) for f in ("flange", "tool", "smr", "imu", *kin.optical_names)]
     qs, vs, as_ = (np.repeat(x[None], n_dense, axis=0) for x in (q, v, a))
     t_chain = time.process_time()
@@ -109,7 +118,7 @@ def _floors(spec, run) -> dict[str, float]:
     t4 = time.process_time()
     repr(floats.tolist())
     t5 = time.process_time()
-    return {"aba_s": t1 - t0, "kinematics_s": t_chain, "pinocchio_fk_rnea_s": t2 - t1, "rtde_format_s": t4 - t3,
+    return {"aba_s": t_aba, "pinocchio_aba_s": t1 - t0, "kinematics_s": t_chain, "pinocchio_fk_rnea_s": t2 - t1, "rtde_format_s": t4 - t3,
             "rtde_python_repr_s": t5 - t4,
             "steps": n_steps, "dense": n_dense, "structural": structural}
 
@@ -123,7 +132,7 @@ def _first_run_overhead_s() -> dict[str, float]:
             "t0 = time.process_time()\n"
             "import numba\n"
             "t1 = time.process_time()\n"
-            "from fusionctl.sim import chain, stepping\n"
+            "from fusionctl.sim import chain, dynamics, stepping\n"
             "d = np.zeros((2, 6))\n"
             "stepping.linear_torque(0, d, d, np.zeros((3, 6)))\n"
             "t2 = time.process_time()\n"
@@ -133,16 +142,19 @@ def _first_run_overhead_s() -> dict[str, float]:
             "t3 = time.process_time()\n"
             "chain.chain_kinematics(kin.model, d, d, d, [kin.frame_id('tool')], forces=True)\n"
             "t4 = time.process_time()\n"
-            "print(t1 - t0, t2 - t1, t4 - t3)\n")
+            "dynamics.link_loop_linear(kin.model, None, np.zeros(6), d, np.ones(6), np.ones(6), 1e-3)\n"
+            "t5 = time.process_time()\n"
+            "print(t1 - t0, t2 - t1, t4 - t3, t5 - t4)\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
     try:
         res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
-        imp, start, first_chain = (float(x) for x in res.stdout.split()[-3:])
+        imp, start, first_chain, first_loop = (float(x) for x in res.stdout.split()[-4:])
     except (subprocess.CalledProcessError, ValueError):
         return {"first_run_in_a_process_extra_cpu_s": float("nan")}
-    return {"first_run_in_a_process_extra_cpu_s": round(imp + start + first_chain, 3),
+    return {"first_run_in_a_process_extra_cpu_s": round(imp + start + first_chain + first_loop, 3),
             "first_run_split_cpu_s": {"numba_import": round(imp, 3), "numba_start_and_stepping_cache": round(start, 3),
-                                      "chain_kinematics_cache": round(first_chain, 3)}}
+                                      "chain_kinematics_cache": round(first_chain, 3),
+                                      "integration_loop_cache": round(first_loop, 3)}}
 
 
 def _profile_run(realism: str, reps: int, tmp: Path) -> dict:
@@ -186,11 +198,14 @@ def _profile_run(realism: str, reps: int, tmp: Path) -> dict:
         f"{p}_bytes_identical_to_before": identical,
         f"{p}_floor_cpu_s": round(med(floor), 3),
         f"{p}_floor_cpu_s_per_6s_run": round(med(floor) * per6, 3),
-        f"{p}_floor_split_cpu_s": {"pinocchio_aba": round(med([f["aba_s"] for f in floors]), 3),
+        f"{p}_floor_split_cpu_s": {"compiled_aba": round(med([f["aba_s"] for f in floors]), 3),
                                    "compiled_chain_kinematics": round(med([f["kinematics_s"] for f in floors]), 3),
                                    "rtde_bulk_format": round(med([f["rtde_format_s"] for f in floors]), 3)},
         f"{p}_rtde_python_repr_cpu_s": round(med([f["rtde_python_repr_s"] for f in floors]), 3),
         f"{p}_dynamics_vs_bare_aba": round(med([t.dynamics for t in fast]) / med([f["aba_s"] for f in floors]), 2),
+        f"{p}_pinocchio_aba_calls_cpu_s": round(med([f["pinocchio_aba_s"] for f in floors]), 3),
+        f"{p}_dynamics_vs_pinocchio_aba_calls": round(med([t.dynamics for t in fast])
+                                                      / med([f["pinocchio_aba_s"] for f in floors]), 2),
         f"{p}_kinematics_vs_bare_chain": round(med([t.kinematics for t in fast])
                                                / med([f["kinematics_s"] for f in floors]), 2),
         f"{p}_pinocchio_fk_rnea_calls_cpu_s": round(med([f["pinocchio_fk_rnea_s"] for f in floors]), 3),

@@ -103,11 +103,11 @@ def linear_loop(h: float, drive: np.ndarray, KD: np.ndarray, state: np.ndarray, 
                 res: np.ndarray, small: np.ndarray) -> None:
     """All steps of the linear spring-damper joints: ``linear_torque(0)``, then per step k ABA
     (``aba_into``, the chain's constants and scratch arrays after ``out``) and ``linear_step``."""
-    a = np.empty(state.shape[1])
+    a = scalars[2]                           # ABA's result
     linear_torque(0, drive, KD, state)
     for k in range(drive.shape[0]):
-        aba_into(state[0], state[1], state[2], joint_placements, parents, inertias, inertia_matrices, armature,
-                 minus_gravity, local, vel, acc, force, momentum, inertia, udinv, scalars, res, small, a)
+        aba_into(state, 0, 1, 2, joint_placements, parents, inertias, inertia_matrices, armature, minus_gravity,
+                 local, vel, acc, force, momentum, inertia, udinv, scalars, res, small)
         linear_step(k, a, h, drive, KD, state, out)
 
 
@@ -119,9 +119,9 @@ def gear_loop(h: float, drive: np.ndarray, state: np.ndarray, P: np.ndarray, sig
               res: np.ndarray, small: np.ndarray) -> None:
     """All steps through the harmonic drive: ``gear_torque(0)``, then per step k ABA and
     ``gear_step`` (arguments as ``linear_loop``'s)."""
-    a = np.empty(state.shape[1])
+    a = scalars[2]                           # ABA's result
     gear_torque(0, drive, state, P, sigma)
     for k in range(drive.shape[1]):
-        aba_into(state[0], state[1], state[4], joint_placements, parents, inertias, inertia_matrices, armature,
-                 minus_gravity, local, vel, acc, force, momentum, inertia, udinv, scalars, res, small, a)
+        aba_into(state, 0, 1, 4, joint_placements, parents, inertias, inertia_matrices, armature, minus_gravity,
+                 local, vel, acc, force, momentum, inertia, udinv, scalars, res, small)
         gear_step(k, a, h, drive, state, P, sigma, out)
