@@ -7,7 +7,7 @@ span). Same-run baselines, interleaved with the measured runs so both see the sa
 ``before``: ``simulate_run(reference=True)``, the numpy loops and per-value writers this
 change replaced (fusionctl.sim.reference), its bytes checked identical to the fast run's;
 ``floor``: what the run cannot avoid while its outputs stay byte-identical, timed bare: one
-pass of the compiled ABA (``fusionctl.sim.articulated``: Pinocchio's ABA, bit for bit) over as
+pass of the compiled ABA (``fusionctl.sim.stepping``: Pinocchio's ABA, bit for bit) over as
 many states as the integration has steps, one pass of the compiled chain kinematics over the
 2 kHz samples
 (``fusionctl.sim.chain``: Pinocchio's placements, frame velocities and accelerations and, with
@@ -42,7 +42,7 @@ import numpy as np
 import pinocchio as pin
 
 from fusionctl.sim import load_simulate_spec, parse_simulate, select_runs, simulate_campaign, simulate_run
-from fusionctl.sim import articulated, chain, controller, dynamics, writers
+from fusionctl.sim import chain, controller, dynamics, stepping, writers
 from fusionctl.sim.campaign import MARGIN_S, campaign_world, run_world
 from fusionctl.sim.controller import CONTROL_RATE_HZ
 from fusionctl.sim.dynamics import substeps_for
@@ -54,12 +54,12 @@ STAGES = ("plan", "dynamics", "kinematics", "sensors", "writing")
 
 
 def _compiled_aba_seconds(model, q: np.ndarray, v: np.ndarray, tau: np.ndarray, n_steps: int) -> float:
-    """CPU seconds of the compiled ABA (``fusionctl.sim.articulated``) over ``n_steps`` copies of
+    """CPU seconds of the compiled ABA (``fusionctl.sim.stepping``) over ``n_steps`` copies of
     the state (q, v, tau), the inputs laid out beforehand."""
     qvt = np.ascontiguousarray(np.repeat(np.stack([q, v, tau])[None], n_steps, axis=0))
-    consts, work, ddq = articulated.chain_dynamics(model), articulated.aba_work(len(q)), np.empty((n_steps, len(q)))
+    consts, work, ddq = stepping.chain_dynamics(model), stepping.aba_work(len(q)), np.empty((n_steps, len(q)))
     t0 = time.process_time()
-    articulated.aba_batch(qvt, *consts, *work, ddq)
+    stepping.aba_batch(qvt, *consts, *work, ddq)
     return time.process_time() - t0
 
 

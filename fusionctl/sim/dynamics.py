@@ -12,7 +12,7 @@ Link side (JointConfig), the two-mass flexible joint of Spong (1987):
 
     M(q_l) q_l'' + C(q_l, q_l') q_l' + G(q_l) = K (q_m - q_l) + D (q_m' - q_l'),
 
-integrated with Pinocchio's ABA (compiled with its bits: ``fusionctl.sim.articulated``) on the
+integrated with Pinocchio's ABA (compiled with its bits: ``fusionctl.sim.stepping``) on the
 TRUE model (tool mass included) by symplectic Euler at >= 2 kHz, starting from static
 equilibrium K (q_m - q_l) = G(q_l) (gravity deflection). The encoders measure q_m; q_m - q_l
 is the deflection they do not see.
@@ -28,7 +28,6 @@ from scipy import linalg, signal
 from scipy.interpolate import CubicSpline
 
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
-import fusionctl.sim.articulated as articulated
 import fusionctl.sim.chain as chain
 import fusionctl.sim.stepping as stepping
 from fusionctl.sim.controller import CONTROL_RATE_HZ
@@ -156,7 +155,7 @@ def link_loop_linear(model, data, q0: np.ndarray, drive: np.ndarray, K: np.ndarr
     state[0] = q0
     drive = np.ascontiguousarray(drive, dtype=float)
     KD = np.ascontiguousarray(np.vstack([K, D]), dtype=float)
-    stepping.linear_loop(h, drive, KD, state, out, *articulated.chain_dynamics(model), *articulated.aba_work(6))
+    stepping.linear_loop(h, drive, KD, state, out, *stepping.chain_dynamics(model), *stepping.aba_work(6))
     ql, vl, al = out
     return ql, vl, al
 
@@ -174,8 +173,8 @@ def link_loop_gear(model, data, q0: np.ndarray, qo: np.ndarray, vo: np.ndarray, 
     P = np.ascontiguousarray(np.vstack([gear.K1, gear.K2, gear.K3, gear.T1, gear.T2, gear.d1, gear.d2,
                                         gear.hysteresis_torque, D]), dtype=float)
     out = np.empty((4, n, 6))
-    stepping.gear_loop(h, drive, state, P, float(gear.hysteresis_sigma), out, *articulated.chain_dynamics(model),
-                       *articulated.aba_work(6))
+    stepping.gear_loop(h, drive, state, P, float(gear.hysteresis_sigma), out, *stepping.chain_dynamics(model),
+                       *stepping.aba_work(6))
     ql, vl, al, tau = out
     return ql, vl, al, tau
 

@@ -1,4 +1,4 @@
-"""The compiled ABA (fusionctl.sim.articulated) gives Pinocchio's bits.
+"""The compiled ABA of the integration (fusionctl.sim.stepping) gives Pinocchio's bits.
 
 The expectation is Pinocchio itself: ``pinocchio.aba(model, data, q, v, tau)`` for the same
 states, compared bit for bit (not to a tolerance), on the true and the controller model of the
@@ -12,7 +12,7 @@ import pinocchio as pin
 import pytest
 
 from fusionctl.sim import parse_simulate
-from fusionctl.sim.articulated import forward_dynamics
+from fusionctl.sim.stepping import forward_dynamics
 from fusionctl.sim.campaign import campaign_world
 
 PIPELINE = {"name": "aba", "robot": "ur5e", "tool": "sensing-unit",
