@@ -23,12 +23,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pinocchio as pin
 import polars as pl
 import tomli_w
 from scipy.spatial.transform import Rotation
 from threadpoolctl import threadpool_limits
 
+import fusionctl.sim.chain as chain
 import fusionctl.sim.controller as controller
 import fusionctl.sim.dynamics as dynamics
 import fusionctl.sim.heldout as heldout
@@ -103,28 +103,31 @@ class RunTimings:
         return dataclasses.asdict(self)
 
 
-def _rtde_controller_fields(ctrl_kin, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(pose x y z rx ry rz, speed vx vy vz wx wy wz) of the TCP as the controller reports them."""
-    model, data = ctrl_kin.model, ctrl_kin.data
-    fid = ctrl_kin.frame_id("tool")
-    n = len(q)
-    pos = np.empty((n, 3))
-    rot = np.empty((n, 3, 3))
-    speed = np.empty((n, 6))
-    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-    for k in range(n):
-        J = pin.computeFrameJacobian(model, data, q[k], fid, lwa)   # also updates the placements
-        M = pin.updateFramePlacement(model, data, fid)
-        pos[k] = M.translation
-        rot[k] = M.rotation
-        speed[k] = J @ qd[k]
+def _tcp_pose_and_speed(fk: chain.ChainKinematics, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pose x y z rx ry rz, speed vx vy vz wx wy wz) of the TCP as the controller reports them,
+    from ``fk`` = ``chain.chain_kinematics`` of the controller model with the tool as its first
+    frame and ``jacobians=True``: the speed is its LOCAL_WORLD_ALIGNED Jacobian times ``qd``, the
+    product per sample as numpy makes it for Pinocchio's (C-ordered) Jacobian."""
+    pos = np.ascontiguousarray(fk.frames[:, 0, :3, 3])
+    rot = np.ascontiguousarray(fk.frames[:, 0, :3, :3])
+    speed = dynamics.batched_matvec(fk.jacobians[:, 0], np.ascontiguousarray(qd, dtype=float), fortran=False)
     rotvec = Rotation.from_matrix(rot).as_rotvec()   # UR convention: axis * angle, angle in [0, pi]
     return np.hstack([pos, rotvec]), speed
 
 
-def _target_moment(ctrl_kin, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
-    model, data = ctrl_kin.model, ctrl_kin.data
-    return np.array([pin.rnea(model, data, q[k], qd[k], qdd[k]) for k in range(len(q))])
+def _controller_fields(ctrl_kin, tq: np.ndarray, tqd: np.ndarray, tqdd: np.ndarray, actual_q: np.ndarray,
+                       actual_qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(target moment = RNEA of the controller model at the targets, actual TCP pose, actual
+    TCP speed, target TCP pose), each as its per-sample Pinocchio call (``rnea``;
+    ``computeFrameJacobian`` in LOCAL_WORLD_ALIGNED and ``updateFramePlacement`` of the tool)
+    gives it, from two compiled chain passes (``fusionctl.sim.chain``, Pinocchio's bits)."""
+    model, tool = ctrl_kin.model, [ctrl_kin.frame_id("tool")]
+    target = chain.chain_kinematics(model, tq, tqd, tqdd, tool, forces=True, jacobians=True)
+    actual = chain.chain_kinematics(model, actual_q, actual_qd, np.zeros_like(actual_qd), tool, jacobians=True)
+    moment = np.ascontiguousarray(target.joint_forces[:, :, 5])   # RNEA's tau = S^T f (revolute z)
+    actual_pose, actual_speed = _tcp_pose_and_speed(actual, actual_qd)
+    target_pose, _ = _tcp_pose_and_speed(target, tqd)
+    return moment, actual_pose, actual_speed, target_pose
 
 
 def _matrix(T: np.ndarray) -> list[list[float]]:
@@ -152,11 +155,11 @@ def simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path, 
 
 def _simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path, reference: bool) -> RunTimings:
     tm = RunTimings()
-    dense_of, w, loops = dynamics.dense_kinematics, writers, None
+    dense_of, w, loops, fields_of = dynamics.dense_kinematics, writers, None, _controller_fields
     if reference:
         import fusionctl.sim.reference as ref
 
-        dense_of, w, loops = ref.dense_kinematics, ref, ref
+        dense_of, w, loops, fields_of = ref.dense_kinematics, ref, ref, ref.controller_fields
     rseed = run_seed(spec.seed, run.name)
     clocks = spec.clocks
     pre = post = clocks.start_skew_max_s + MARGIN_S
@@ -190,11 +193,9 @@ def _simulate_run(spec: SimulateSpec, world: World, run: RunSpec, run_dir: Path,
     enc = sensors.encoders(_rng(rseed, "encoders"), states, fine, spec.encoder, spec.joints,
                            side=spec.held_out.encoder_side)
     tq, tqd, tqdd = cmd.q[rows], cmd.qd[rows], cmd.qdd[rows]
-    moment = _target_moment(ctrl_kin, tq, tqd, tqdd)
+    moment, actual_pose, actual_speed, target_pose = fields_of(ctrl_kin, tq, tqd, tqdd, enc.actual_q, enc.actual_qd)
     kt = np.asarray(spec.joints.torque_constant_nm_a)
     target_current = (moment + sensors.friction(tqd, spec.joints)) / kt
-    actual_pose, actual_speed = _rtde_controller_fields(ctrl_kin, enc.actual_q, enc.actual_qd)
-    target_pose, _ = _rtde_controller_fields(ctrl_kin, tq, tqd)
 
     # --- devices on their own clocks ---
     ref_start, ref_end = float(t_ns[0]) / NS, float(t_ns[-1]) / NS

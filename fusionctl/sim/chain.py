@@ -15,7 +15,10 @@ no FMA) performs, in the same order:
 - ``v_i = (0, w_i e_z) + liMi^-1 v_parent``, ``a_i = v_i x (0, w_i e_z) + qdd_i e_z +
   liMi^-1 a_parent`` (``forwardKinematics(q, v, a)``), ``X^-1 (v, w) = (R^T (v - t x w), R^T w)``;
 - a frame's velocity in LOCAL_WORLD_ALIGNED ``R_i (v + w x t_f)``, in LOCAL ``X_f^-1 v_i``, its
-  classical acceleration in LOCAL ``X_f^-1 a_i`` plus ``w x v`` of the LOCAL velocity.
+  classical acceleration in LOCAL ``X_f^-1 a_i`` plus ``w x v`` of the LOCAL velocity;
+- a frame's Jacobian in LOCAL_WORLD_ALIGNED (``computeFrameJacobian``): for each joint a
+  supporting it ``((t_a - p_f) x z_a, z_a)`` (``z_a`` the joint's axis, column 2 of its rotation),
+  zero columns for the others.
 
 The small helpers are inlined into the kernel (``compiled(inline=True)``): as calls, each
 passed its array views with reference counting, and the pass took 1.7x as long.
@@ -120,10 +123,12 @@ def _act_force(X: np.ndarray, f: np.ndarray, out: np.ndarray, tmp: np.ndarray) -
 def chain_kernel(q: np.ndarray, v: np.ndarray, a: np.ndarray, joint_placements: np.ndarray, parents: np.ndarray,
                  inertias: np.ndarray, gravity: np.ndarray, frame_placements: np.ndarray, frame_joints: np.ndarray,
                  joints_out: np.ndarray, frames_out: np.ndarray, lwa_linear: np.ndarray,
-                 local_velocity: np.ndarray, local_classical: np.ndarray, joint_forces: np.ndarray) -> None:
+                 local_velocity: np.ndarray, local_classical: np.ndarray, joint_forces: np.ndarray,
+                 jacobians: np.ndarray) -> None:
     """The arrays of ``chain_kinematics`` (its docstring), written into the output arrays.
     ``inertias`` (nj, 10): mass, lever (3), rotational inertia about the lever (xx, xy, yy, xz,
-    yz, zz); the joint forces are computed when ``joint_forces`` has n rows (else none)."""
+    yz, zz); the joint forces and the frame Jacobians are computed when ``joint_forces`` and
+    ``jacobians`` have n rows (else not)."""
     nj = joint_placements.shape[0]
     local = np.zeros((nj, 4, 4))
     vel = np.zeros((nj, 6))
@@ -133,6 +138,7 @@ def chain_kernel(q: np.ndarray, v: np.ndarray, a: np.ndarray, joint_placements: 
     h = np.empty(6)
     minus_g = -gravity
     forces = joint_forces.shape[0] == q.shape[0]
+    jacobian = jacobians.shape[0] == q.shape[0]
     m = np.empty(6)
     t3 = np.empty(3)
     x3 = np.empty(3)
@@ -207,6 +213,22 @@ def chain_kernel(q: np.ndarray, v: np.ndarray, a: np.ndarray, joint_placements: 
             _cross(lv[3:], lv[:3], t3)
             for r in range(3):
                 lc[r] = m[r] + t3[r]
+            if jacobian:   # LOCAL_WORLD_ALIGNED: (t_a - p_f) x z_a, z_a for the joints a supporting f
+                Jf = jacobians[k, f]
+                Jf[:, :] = 0.0
+                ja = j
+                while ja >= 0:
+                    Ha = joints_out[k, ja]
+                    d0 = Ha[0, 3] - frames_out[k, f, 0, 3]
+                    d1 = Ha[1, 3] - frames_out[k, f, 1, 3]
+                    d2 = Ha[2, 3] - frames_out[k, f, 2, 3]
+                    Jf[0, ja] = d1 * Ha[2, 2] - d2 * Ha[1, 2]
+                    Jf[1, ja] = d2 * Ha[0, 2] - d0 * Ha[2, 2]
+                    Jf[2, ja] = d0 * Ha[1, 2] - d1 * Ha[0, 2]
+                    Jf[3, ja] = Ha[0, 2]
+                    Jf[4, ja] = Ha[1, 2]
+                    Jf[5, ja] = Ha[2, 2]
+                    ja = parents[ja]
 
 
 class ChainKinematics(NamedTuple):
@@ -214,7 +236,8 @@ class ChainKinematics(NamedTuple):
     for frame j of the ``frame_ids`` asked for: ``frames`` (n, nf, 4, 4) = ``data.oMf``,
     ``lwa_linear`` (n, nf, 3) m/s = ``getFrameVelocity(.., LOCAL_WORLD_ALIGNED).linear``,
     ``local_velocity`` (n, nf, 6) (m/s, rad/s) = ``getFrameVelocity(.., LOCAL).vector``,
-    ``local_classical`` (n, nf, 3) m/s^2 = ``getFrameClassicalAcceleration(.., LOCAL).linear``."""
+    ``local_classical`` (n, nf, 3) m/s^2 = ``getFrameClassicalAcceleration(.., LOCAL).linear``;
+    ``joint_forces`` (n, nj, 6) and ``jacobians`` (n, nf, 6, nj) when asked for (else None)."""
 
     joints: np.ndarray
     frames: np.ndarray
@@ -222,14 +245,17 @@ class ChainKinematics(NamedTuple):
     local_velocity: np.ndarray
     local_classical: np.ndarray
     joint_forces: np.ndarray | None
+    jacobians: np.ndarray | None
 
 
 def chain_kinematics(model, q: np.ndarray, v: np.ndarray, a: np.ndarray, frame_ids: list[int], *,
-                     forces: bool = False) -> ChainKinematics:
+                     forces: bool = False, jacobians: bool = False) -> ChainKinematics:
     """What ``pinocchio.forwardKinematics(model, data, q[k], v[k], a[k])`` and the frame getters
     give for every row k of ``q``, ``v``, ``a`` (n, nj: rad, rad/s, rad/s^2), bit for bit;
     ``forces``: also ``joint_forces`` (n, nj, 6) (N, N m) = ``data.f[1:]`` (local frames) after
-    ``pinocchio.rnea(model, data, q[k], v[k], a[k])``, else None.
+    ``pinocchio.rnea(model, data, q[k], v[k], a[k])``, else None (the joint torques are
+    ``joint_forces[..., 5]``, RNEA's ``S^T f``); ``jacobians``: also ``jacobians`` (n, nf, 6, nj) =
+    ``computeFrameJacobian(model, data, q[k], frame, LOCAL_WORLD_ALIGNED)``, else None.
     ``model``: revolute-z joints only, frames on joints (else ValueError)."""
     kinds = {j.shortname() for j in model.joints[1:]}
     if kinds != {"JointModelRZ"}:
@@ -249,6 +275,8 @@ def chain_kinematics(model, q: np.ndarray, v: np.ndarray, a: np.ndarray, frame_i
                           I.inertia[1, 2], I.inertia[2, 2]] for I in list(model.inertias)[1:nj + 1]], dtype=float)
     gravity = np.array(model.gravity.vector, dtype=float)
     out = ChainKinematics(np.empty((n, nj, 4, 4)), np.empty((n, nf, 4, 4)), np.empty((n, nf, 3)),
-                          np.empty((n, nf, 6)), np.empty((n, nf, 3)), np.empty((n if forces else 0, nj, 6)))
+                          np.empty((n, nf, 6)), np.empty((n, nf, 3)), np.empty((n if forces else 0, nj, 6)),
+                          np.empty((n if jacobians else 0, nf, 6, nj)))
     chain_kernel(q, v, a, joint_placements, parents, inertias, gravity, frame_placements, frame_joints, *out)
-    return out if forces else out._replace(joint_forces=None)
+    return out._replace(joint_forces=out.joint_forces if forces else None,
+                        jacobians=out.jacobians if jacobians else None)

@@ -211,8 +211,8 @@ class DenseKinematics:
     tool_rot: np.ndarray | None = None   # (N, 3, 3) tool orientation in base (held-out: SMR centring)
 
 
-def _batched_matvec(R: np.ndarray, x: np.ndarray, *, fortran: bool) -> np.ndarray:
-    """``R[k] @ x[k]`` for stacks of 3x3 matrices, each item laid out in memory as the per-sample
+def batched_matvec(R: np.ndarray, x: np.ndarray, *, fortran: bool) -> np.ndarray:
+    """``R[k] @ x[k]`` for stacks of small matrices, each item laid out in memory as the per-sample
     product had it (``fortran``: column-major, as Pinocchio hands out rotations; else row-major,
     e.g. their transposes), so numpy takes the same BLAS kernel and the bits are the per-sample
     loop's."""
@@ -238,7 +238,7 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     time cost about ten times its own computation: ``fusionctl.sim.chain`` computes the same
     placements, frame velocities and accelerations and RNEA's joint forces for all samples in
     one compiled call, bit for bit. The small products (R^T g, the joint moments R f) are
-    batched numpy, item layouts kept (``_batched_matvec``). The structural model takes each
+    batched numpy, item layouts kept (``batched_matvec``). The structural model takes each
     sample's joint placements and joint forces at that sample's own state."""
     step = int(states.substeps // (DENSE_RATE_HZ / CONTROL_RATE_HZ))
     q, v, a = states.q_link[::step], states.qd_link[::step], states.qdd_link[::step]
@@ -260,7 +260,7 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     acc = np.ascontiguousarray(fk.local_classical[:, 3])
     rate = np.ascontiguousarray(fk.local_velocity[:, 3, 3:])
     # R^T g per sample (R^T of a column-major R is row-major)
-    force = acc - _batched_matvec(np.swapaxes(R_imu, -1, -2), GRAVITY, fortran=False)
+    force = acc - batched_matvec(np.swapaxes(R_imu, -1, -2), GRAVITY, fortran=False)
     tcp = H_tool[:, :3, 3].copy()
     osa = np.ascontiguousarray(H_os[:, :, :3, 0])
     if held_out is None:
@@ -275,7 +275,7 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     rot = np.ascontiguousarray(H_tool[:, :3, :3])
     origins = np.ascontiguousarray(H_joint[:, :, :3, 3])
     axes = np.ascontiguousarray(H_joint[:, :6, :3, 2])
-    moments = _batched_matvec(H_joint[:, :6, :3, :3], f_joint, fortran=True)
+    moments = batched_matvec(H_joint[:, :6, :3, :3], f_joint, fortran=True)
     os_pos = np.ascontiguousarray(np.swapaxes(H_os[:, :, :3, 3], 0, 1))
     pts = np.concatenate([tcp[:, None], smr[:, None], os_pos], axis=1)
     d = structural_displacement(origins, axes, moments, held_out, pts)

@@ -1,9 +1,11 @@
 """The simulator's loops as they were written before they were made fast (kept verbatim).
 
-The flexible-joint stepping with numpy on 6-vectors, the dense kinematics with every frame
-read separately, and the raw-file writers formatting value by value. They produce the same
-bits and bytes as ``fusionctl.sim.dynamics`` and ``fusionctl.sim.writers``:
-tests/stages/test_simulate.py checks that, and ``fusionctl bench simulate`` times both in the
+The flexible-joint stepping with numpy on 6-vectors around Pinocchio's ABA, the dense
+kinematics with every frame read separately, the controller's RTDE fields (TCP pose and speed,
+target moment) by Pinocchio calls per sample, and the raw-file writers formatting value by
+value. They produce the same bits and bytes as ``fusionctl.sim.dynamics``,
+``fusionctl.sim.campaign`` and ``fusionctl.sim.writers``: tests/stages/test_heldout_fast_paths.py
+and tests/stages/test_sim_chain.py check that, and ``fusionctl bench simulate`` times both in the
 same run (the speed-up is a same-run ratio). Nothing in the simulator calls this module.
 The writers return the bytes instead of writing a file when ``path`` is None.
 """
@@ -14,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+from scipy.spatial.transform import Rotation
 
 from fusionctl import __version__
 from fusionctl.core.kinematics import GRAVITY, RobotKinematics
@@ -142,6 +145,39 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
             osv[i] += np.gradient(d[:, 2 + i], t, axis=0)
     return DenseKinematics(t=t, tcp=tcp, smr=smr, os_velocity=osv, os_axis=osa,
                            imu_force=force, imu_rate=rate, tool_rot=rot)
+
+
+def _rtde_controller_fields(ctrl_kin, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pose x y z rx ry rz, speed vx vy vz wx wy wz) of the TCP as the controller reports them."""
+    model, data = ctrl_kin.model, ctrl_kin.data
+    fid = ctrl_kin.frame_id("tool")
+    n = len(q)
+    pos = np.empty((n, 3))
+    rot = np.empty((n, 3, 3))
+    speed = np.empty((n, 6))
+    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    for k in range(n):
+        J = pin.computeFrameJacobian(model, data, q[k], fid, lwa)   # also updates the placements
+        M = pin.updateFramePlacement(model, data, fid)
+        pos[k] = M.translation
+        rot[k] = M.rotation
+        speed[k] = J @ qd[k]
+    rotvec = Rotation.from_matrix(rot).as_rotvec()   # UR convention: axis * angle, angle in [0, pi]
+    return np.hstack([pos, rotvec]), speed
+
+
+def _target_moment(ctrl_kin, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+    model, data = ctrl_kin.model, ctrl_kin.data
+    return np.array([pin.rnea(model, data, q[k], qd[k], qdd[k]) for k in range(len(q))])
+
+
+def controller_fields(ctrl_kin, tq: np.ndarray, tqd: np.ndarray, tqdd: np.ndarray, actual_q: np.ndarray,
+                      actual_qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``fusionctl.sim.campaign._controller_fields`` as per-sample Pinocchio calls."""
+    moment = _target_moment(ctrl_kin, tq, tqd, tqdd)
+    actual_pose, actual_speed = _rtde_controller_fields(ctrl_kin, actual_q, actual_qd)
+    target_pose, _ = _rtde_controller_fields(ctrl_kin, tq, tqd)
+    return moment, actual_pose, actual_speed, target_pose
 
 
 def _rows(columns: list[list[str]], sep: str, end: str) -> bytes:

@@ -2,16 +2,18 @@
 
 The expectation is Pinocchio itself: ``forwardKinematics(q, v, a)`` then ``data.oMi``,
 ``updateFramePlacement``, ``getFrameVelocity`` and ``getFrameClassicalAcceleration`` for the
-same joint states (and ``rnea``'s joint forces), compared bit for bit (not to a tolerance), on the true and the controller
-model of the paper pipeline, on angles over several turns and at rest (signed zeros).
+same joint states (and ``rnea``'s joint forces, ``computeFrameJacobian``'s LOCAL_WORLD_ALIGNED
+Jacobians), compared bit for bit (not to a tolerance), on the true and the controller model of
+the paper pipeline, on angles over several turns and at rest (signed zeros); and the
+controller's RTDE fields made from them against the per-sample Pinocchio calls they replaced.
 """
 
 import numpy as np
 import pinocchio as pin
 import pytest
 
-from fusionctl.sim import parse_simulate
-from fusionctl.sim.campaign import campaign_world
+from fusionctl.sim import parse_simulate, reference
+from fusionctl.sim.campaign import _controller_fields, campaign_world
 from fusionctl.sim.chain import chain_kinematics
 
 PIPELINE = {"name": "chain", "robot": "ur5e", "tool": "sensing-unit",
@@ -38,8 +40,10 @@ def test_chain_kinematics_are_pinocchios_bit_for_bit(world, which):
     q, v, a = rng.uniform(-7.0, 7.0, (400, 6)), rng.normal(0.0, 1.0, (400, 6)), rng.normal(0.0, 5.0, (400, 6))
     q[0] = v[0] = a[0] = 0.0                  # exact zeros: signed zeros in the products
     v[1] = a[1] = 0.0                         # at rest in a pose
-    out = chain_kinematics(model, q, v, a, fids, forces=True)
-    assert chain_kinematics(model, q[:2], v[:2], a[:2], fids).joint_forces is None
+    out = chain_kinematics(model, q, v, a, fids, forces=True, jacobians=True)
+    plain = chain_kinematics(model, q[:2], v[:2], a[:2], fids)
+    assert plain.joint_forces is None and plain.jacobians is None
+    assert out.jacobians.shape == (400, len(fids), 6, 6)
     assert out.joints.shape == (400, 6, 4, 4) and out.frames.shape == (400, len(fids), 4, 4)
     for k in range(len(q)):
         pin.forwardKinematics(model, data, q[k], v[k], a[k])
@@ -56,6 +60,24 @@ def test_chain_kinematics_are_pinocchios_bit_for_bit(world, which):
         pin.rnea(model, data, q[k], v[k], a[k])
         for i in range(6):
             assert _bits(out.joint_forces[k, i]) == _bits(data.f[i + 1].vector), (k, i)
+        for j, fid in enumerate(fids):
+            assert _bits(out.jacobians[k, j]) == _bits(pin.computeFrameJacobian(model, data, q[k], fid, LWA)), \
+                (k, names[j])
+
+
+def test_controller_rtde_fields_are_the_per_sample_pinocchio_calls_bits(world):
+    """The target moment, the actual TCP pose and speed and the target TCP pose from the
+    compiled chain give the bytes of the per-sample Pinocchio loop (``fusionctl.sim.reference``)."""
+    kin = world.controller_kinematics()
+    rng = np.random.default_rng(3)
+    n = 300
+    tq, aq = rng.uniform(-3.0, 3.0, (2, n, 6))
+    tqd, aqd, tqdd = rng.normal(0.0, 0.5, (3, n, 6))
+    tqd[:5] = tqdd[:5] = aqd[:5] = 0.0           # at rest, as at the start of a run
+    fast = _controller_fields(kin, tq, tqd, tqdd, aq, aqd)
+    slow = reference.controller_fields(kin, tq, tqd, tqdd, aq, aqd)
+    for got, expected in zip(fast, slow):
+        assert got.shape == expected.shape and got.tobytes() == expected.tobytes()
 
 
 def test_the_flange_is_where_the_dh_product_puts_it_and_moves_as_its_finite_difference(world):
