@@ -248,6 +248,23 @@ class ChainKinematics(NamedTuple):
     jacobians: np.ndarray | None
 
 
+def chain_arrays(model, what: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(joint placements (nj, 4, 4), parent indices (nj; -1 for the base), inertias (nj, 10:
+    mass, lever (3), rotational inertia about the lever: xx, xy, yy, xz, yz, zz)) of the
+    Pinocchio ``model``, as the compiled kernels read them; ValueError naming ``what`` unless
+    every joint is revolute-z."""
+    kinds = {j.shortname() for j in model.joints[1:]}
+    if kinds != {"JointModelRZ"}:
+        raise ValueError(f"{what} handle revolute-z joints only, the model has {sorted(kinds)}")
+    nj = model.njoints - 1
+    joint_placements = np.array([model.jointPlacements[i].homogeneous for i in range(1, nj + 1)]).reshape(nj, 4, 4)
+    parents = np.array([model.parents[i] - 1 for i in range(1, nj + 1)], dtype=np.int64)
+    inertias = np.array([[I.mass, *I.lever, I.inertia[0, 0], I.inertia[0, 1], I.inertia[1, 1], I.inertia[0, 2],
+                          I.inertia[1, 2], I.inertia[2, 2]] for I in list(model.inertias)[1:nj + 1]],
+                        dtype=float).reshape(nj, 10)
+    return joint_placements, parents, inertias
+
+
 def chain_kinematics(model, q: np.ndarray, v: np.ndarray, a: np.ndarray, frame_ids: list[int], *,
                      forces: bool = False, jacobians: bool = False) -> ChainKinematics:
     """What ``pinocchio.forwardKinematics(model, data, q[k], v[k], a[k])`` and the frame getters
@@ -257,12 +274,8 @@ def chain_kinematics(model, q: np.ndarray, v: np.ndarray, a: np.ndarray, frame_i
     ``joint_forces[..., 5]``, RNEA's ``S^T f``); ``jacobians``: also ``jacobians`` (n, nf, 6, nj) =
     ``computeFrameJacobian(model, data, q[k], frame, LOCAL_WORLD_ALIGNED)``, else None.
     ``model``: revolute-z joints only, frames on joints (else ValueError)."""
-    kinds = {j.shortname() for j in model.joints[1:]}
-    if kinds != {"JointModelRZ"}:
-        raise ValueError(f"compiled chain kinematics handle revolute-z joints only, the model has {sorted(kinds)}")
-    nj = model.njoints - 1
-    joint_placements = np.array([model.jointPlacements[i].homogeneous for i in range(1, nj + 1)])
-    parents = np.array([model.parents[i] - 1 for i in range(1, nj + 1)], dtype=np.int64)
+    joint_placements, parents, inertias = chain_arrays(model, "compiled chain kinematics")
+    nj = len(parents)
     frames = [model.frames[f] for f in frame_ids]
     if any(f.parentJoint < 1 for f in frames):
         raise ValueError("compiled chain kinematics: a frame on the base (joint 0) is not handled")
@@ -271,8 +284,6 @@ def chain_kinematics(model, q: np.ndarray, v: np.ndarray, a: np.ndarray, frame_i
     frame_joints = np.array([f.parentJoint - 1 for f in frames], dtype=np.int64)
     q, v, a = (np.ascontiguousarray(x, dtype=float).reshape(-1, nj) for x in (q, v, a))
     n = len(q)
-    inertias = np.array([[I.mass, *I.lever, I.inertia[0, 0], I.inertia[0, 1], I.inertia[1, 1], I.inertia[0, 2],
-                          I.inertia[1, 2], I.inertia[2, 2]] for I in list(model.inertias)[1:nj + 1]], dtype=float)
     gravity = np.array(model.gravity.vector, dtype=float)
     out = ChainKinematics(np.empty((n, nj, 4, 4)), np.empty((n, nf, 4, 4)), np.empty((n, nf, 3)),
                           np.empty((n, nf, 6)), np.empty((n, nf, 3)), np.empty((n if forces else 0, nj, 6)),

@@ -48,6 +48,7 @@ from typing import NamedTuple
 import numpy as np
 
 from fusionctl.core.filters.ekf_compiled import compiled as _compiled
+from fusionctl.sim.chain import chain_arrays   # Python only: the kernels below call nothing of chain.py
 
 @_compiled(inline=True)
 def _sum3(a0: float, a1: float, a2: float, r: int) -> float:
@@ -272,20 +273,12 @@ class ChainDynamics(NamedTuple):
 
 def chain_dynamics(model) -> ChainDynamics:
     """The constants of ``model`` (a Pinocchio model: revolute-z joints only, else ValueError)
-    that ``aba_into`` reads."""
-    kinds = {j.shortname() for j in model.joints[1:]}
-    if kinds != {"JointModelRZ"}:
-        raise ValueError(f"compiled ABA handles revolute-z joints only, the model has {sorted(kinds)}")
-    nj = model.njoints - 1
-    inertia_list = list(model.inertias)[1:nj + 1]
-    return ChainDynamics(
-        np.array([model.jointPlacements[i].homogeneous for i in range(1, nj + 1)]),
-        np.array([model.parents[i] - 1 for i in range(1, nj + 1)], dtype=np.int64),
-        np.array([[I.mass, *I.lever, I.inertia[0, 0], I.inertia[0, 1], I.inertia[1, 1], I.inertia[0, 2],
-                   I.inertia[1, 2], I.inertia[2, 2]] for I in inertia_list], dtype=float),
-        np.array([I.matrix() for I in inertia_list], dtype=float),
-        np.array(model.armature, dtype=float),
-        -np.array(model.gravity.vector, dtype=float))
+    that ``aba_into`` reads (``fusionctl.sim.chain.chain_arrays`` and the rest)."""
+    joint_placements, parents, inertias = chain_arrays(model, "compiled ABA")
+    nj = len(parents)
+    return ChainDynamics(joint_placements, parents, inertias,
+                         np.array([I.matrix() for I in list(model.inertias)[1:nj + 1]], dtype=float).reshape(nj, 6, 6),
+                         np.array(model.armature, dtype=float), -np.array(model.gravity.vector, dtype=float))
 
 
 @_compiled
