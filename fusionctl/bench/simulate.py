@@ -14,9 +14,10 @@ many states as the integration has steps, one pass of the compiled chain kinemat
 held-out structure, RNEA's joint forces, bit for bit) and the bulk formatting of as many RTDE
 floats (``rtde_python_repr`` is ``repr`` of them, what the format is defined by). The bare
 Pinocchio calls the dynamics and kinematics made before (ABA per integration step,
-forwardKinematics and RNEA per sample, from Python) are timed too (``dynamics_vs_pinocchio_aba_calls``,
-``kinematics_vs_pinocchio_calls``: the stage, everything around included, over them). ``*_vs_bare_*``: a stage over its floor. CPU
-seconds (``process_time``), medians of repetitions; the machine is shared, so read the ratios.
+forwardKinematics and RNEA per sample, from Python) are timed too
+(``dynamics_vs_pinocchio_aba_calls``, ``kinematics_vs_pinocchio_calls``: the stage, everything
+around included, over them). ``*_vs_bare_*``: a stage over its floor. CPU seconds
+(``process_time``), medians of repetitions; the machine is shared, so read the ratios.
 The first run of a process also pays numba's import and start-up (compiled stepping, chain
 kinematics and integration loop): reported apart, from a fresh process, once per worker.
 
@@ -118,8 +119,8 @@ def _floors(spec, run) -> dict[str, float]:
     t4 = time.process_time()
     repr(floats.tolist())
     t5 = time.process_time()
-    return {"aba_s": t_aba, "pinocchio_aba_s": t1 - t0, "kinematics_s": t_chain, "pinocchio_fk_rnea_s": t2 - t1, "rtde_format_s": t4 - t3,
-            "rtde_python_repr_s": t5 - t4,
+    return {"aba_s": t_aba, "pinocchio_aba_s": t1 - t0, "kinematics_s": t_chain, "pinocchio_fk_rnea_s": t2 - t1,
+            "rtde_format_s": t4 - t3, "rtde_python_repr_s": t5 - t4,
             "steps": n_steps, "dense": n_dense, "structural": structural}
 
 

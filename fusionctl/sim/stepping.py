@@ -48,7 +48,10 @@ from typing import NamedTuple
 import numpy as np
 
 from fusionctl.core.filters.ekf_compiled import compiled as _compiled
-from fusionctl.sim.chain import chain_arrays   # Python only: the kernels below call nothing of chain.py
+
+# Python only: the kernels below call nothing of chain.py (see the module docstring)
+from fusionctl.sim.chain import chain_arrays
+
 
 @_compiled(inline=True)
 def _sum3(a0: float, a1: float, a2: float, r: int) -> float:

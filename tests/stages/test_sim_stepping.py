@@ -12,8 +12,8 @@ import pinocchio as pin
 import pytest
 
 from fusionctl.sim import parse_simulate
-from fusionctl.sim.stepping import forward_dynamics
 from fusionctl.sim.campaign import campaign_world
+from fusionctl.sim.stepping import forward_dynamics
 
 PIPELINE = {"name": "aba", "robot": "ur5e", "tool": "sensing-unit",
             "simulate": {"seed": 3, "realism": "held-out", "runs": [{"path": "triangle", "feed_mm_s": 150.0}]}}
