@@ -12,9 +12,10 @@ Link side (JointConfig), the two-mass flexible joint of Spong (1987):
 
     M(q_l) q_l'' + C(q_l, q_l') q_l' + G(q_l) = K (q_m - q_l) + D (q_m' - q_l'),
 
-integrated with Pinocchio's ABA on the TRUE model (tool mass included) by symplectic Euler
-at >= 2 kHz, starting from static equilibrium K (q_m - q_l) = G(q_l) (gravity deflection).
-The encoders measure q_m; q_m - q_l is the deflection they do not see.
+integrated with Pinocchio's ABA (compiled with its bits: ``fusionctl.sim.stepping``) on the
+TRUE model (tool mass included) by symplectic Euler at >= 2 kHz, starting from static
+equilibrium K (q_m - q_l) = G(q_l) (gravity deflection). The encoders measure q_m; q_m - q_l
+is the deflection they do not see.
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pinocchio as pin
 from scipy import linalg, signal
 from scipy.interpolate import CubicSpline
 
@@ -146,19 +146,16 @@ def simulate_joints(true_kin: RobotKinematics, t_ctrl: np.ndarray, q_cmd: np.nda
 def link_loop_linear(model, data, q0: np.ndarray, drive: np.ndarray, K: np.ndarray, D: np.ndarray,
                      h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Symplectic Euler of M(q) q'' + C q' + G = drive - K q - D q' from (q0, 0): v from
-    a(q_k, v_k), then q from the new v. (q_l, v_l, a_l) on every step. The arithmetic around
-    ABA is one compiled call per step (``fusionctl.sim.stepping``), q, v, tau updated in place."""
+    a(q_k, v_k), then q from the new v. (q_l, v_l, a_l) on every step. All steps in one compiled
+    call (``fusionctl.sim.stepping``: Pinocchio's ABA, bit for bit, and the arithmetic around
+    it); ``data`` is not used (the interface of ``fusionctl.sim.reference``'s loop)."""
     n = len(drive)
     out = np.empty((3, n, 6))
-    state = np.zeros((3, 6))                 # rows q, v, tau: updated in place by the compiled step
+    state = np.zeros((3, 6))                 # rows q, v, tau: updated in place by the compiled loop
     state[0] = q0
-    q, v, tau = state                        # views handed to ABA
     drive = np.ascontiguousarray(drive, dtype=float)
     KD = np.ascontiguousarray(np.vstack([K, D]), dtype=float)
-    stepping.linear_torque(0, drive, KD, state)
-    aba, step = pin.aba, stepping.linear_step
-    for k in range(n):
-        step(k, aba(model, data, q, v, tau), h, drive, KD, state, out)
+    stepping.linear_loop(h, drive, KD, state, out, *stepping.chain_dynamics(model), *stepping.aba_work(6))
     ql, vl, al = out
     return ql, vl, al
 
@@ -166,22 +163,18 @@ def link_loop_linear(model, data, q0: np.ndarray, drive: np.ndarray, K: np.ndarr
 def link_loop_gear(model, data, q0: np.ndarray, qo: np.ndarray, vo: np.ndarray, gear: GearModel, D: np.ndarray,
                    h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The same through the harmonic drive: per step d = q_o - q_l, z = dahl_step(z, d - d_prev),
-    torque = spring(d) + T_h z + D (v_o - v), a = ABA, then symplectic Euler; all but ABA in one
+    torque = spring(d) + T_h z + D (v_o - v), a = ABA, then symplectic Euler; all steps in one
     compiled call. (q_l, v_l, a_l, torque) on every step."""
     n = len(qo)
     drive = np.ascontiguousarray(np.stack([qo, vo]), dtype=float)   # q_o, v_o
     state = np.zeros((5, 6))                 # rows q, v, z, d_prev, torque: updated in place
     state[0] = q0
     state[3] = drive[0, 0] - state[0]
-    q, v, torque = state[0], state[1], state[4]   # views handed to ABA
     P = np.ascontiguousarray(np.vstack([gear.K1, gear.K2, gear.K3, gear.T1, gear.T2, gear.d1, gear.d2,
                                         gear.hysteresis_torque, D]), dtype=float)
     out = np.empty((4, n, 6))
-    sigma = float(gear.hysteresis_sigma)
-    stepping.gear_torque(0, drive, state, P, sigma)
-    aba, step = pin.aba, stepping.gear_step
-    for k in range(n):
-        step(k, aba(model, data, q, v, torque), h, drive, state, P, sigma, out)
+    stepping.gear_loop(h, drive, state, P, float(gear.hysteresis_sigma), out, *stepping.chain_dynamics(model),
+                       *stepping.aba_work(6))
     ql, vl, al, tau = out
     return ql, vl, al, tau
 
@@ -218,8 +211,8 @@ class DenseKinematics:
     tool_rot: np.ndarray | None = None   # (N, 3, 3) tool orientation in base (held-out: SMR centring)
 
 
-def _batched_matvec(R: np.ndarray, x: np.ndarray, *, fortran: bool) -> np.ndarray:
-    """``R[k] @ x[k]`` for stacks of 3x3 matrices, each item laid out in memory as the per-sample
+def batched_matvec(R: np.ndarray, x: np.ndarray, *, fortran: bool) -> np.ndarray:
+    """``R[k] @ x[k]`` for stacks of small matrices, each item laid out in memory as the per-sample
     product had it (``fortran``: column-major, as Pinocchio hands out rotations; else row-major,
     e.g. their transposes), so numpy takes the same BLAS kernel and the bits are the per-sample
     loop's."""
@@ -245,7 +238,7 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     time cost about ten times its own computation: ``fusionctl.sim.chain`` computes the same
     placements, frame velocities and accelerations and RNEA's joint forces for all samples in
     one compiled call, bit for bit. The small products (R^T g, the joint moments R f) are
-    batched numpy, item layouts kept (``_batched_matvec``). The structural model takes each
+    batched numpy, item layouts kept (``batched_matvec``). The structural model takes each
     sample's joint placements and joint forces at that sample's own state."""
     step = int(states.substeps // (DENSE_RATE_HZ / CONTROL_RATE_HZ))
     q, v, a = states.q_link[::step], states.qd_link[::step], states.qdd_link[::step]
@@ -267,7 +260,7 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     acc = np.ascontiguousarray(fk.local_classical[:, 3])
     rate = np.ascontiguousarray(fk.local_velocity[:, 3, 3:])
     # R^T g per sample (R^T of a column-major R is row-major)
-    force = acc - _batched_matvec(np.swapaxes(R_imu, -1, -2), GRAVITY, fortran=False)
+    force = acc - batched_matvec(np.swapaxes(R_imu, -1, -2), GRAVITY, fortran=False)
     tcp = H_tool[:, :3, 3].copy()
     osa = np.ascontiguousarray(H_os[:, :, :3, 0])
     if held_out is None:
@@ -282,7 +275,7 @@ def dense_kinematics(true_kin: RobotKinematics, states: JointStates,
     rot = np.ascontiguousarray(H_tool[:, :3, :3])
     origins = np.ascontiguousarray(H_joint[:, :, :3, 3])
     axes = np.ascontiguousarray(H_joint[:, :6, :3, 2])
-    moments = _batched_matvec(H_joint[:, :6, :3, :3], f_joint, fortran=True)
+    moments = batched_matvec(H_joint[:, :6, :3, :3], f_joint, fortran=True)
     os_pos = np.ascontiguousarray(np.swapaxes(H_os[:, :, :3, 3], 0, 1))
     pts = np.concatenate([tcp[:, None], smr[:, None], os_pos], axis=1)
     d = structural_displacement(origins, axes, moments, held_out, pts)
