@@ -347,21 +347,69 @@ def test_the_loops_link_covariance_has_the_bits_of_the_full_one(kin, elastic):
 
 
 def test_events_merge_in_time_then_imu_optical_encoder_then_index():
-    """The one stable sort gives lexsort's order, ties at equal times included."""
+    """The compiled merge gives lexsort's order of the samples inside the robot span, ties at
+    equal times (and repeated robot times) included; the rest is dropped and counted."""
     from fusionctl.core.filters.ekf_problem import Measurements, merge_events
 
     t_rob = np.arange(0, 100, 10, dtype=np.int64) * 1_000_000
-    t_opt = np.sort(RNG.choice(t_rob, 12)).astype(np.int64)          # repeats and ties with the robot
-    t_imu = np.sort(np.r_[t_rob[::3], t_rob[2], t_opt[:3]]).astype(np.int64)
+    t_rob[4] = t_rob[3]                                                # a repeated robot time
+    t_opt = np.sort(np.r_[RNG.choice(t_rob, 12), -5, 95_000_000, 120_000_000]).astype(np.int64)
+    t_imu = np.sort(np.r_[t_rob[::3], t_rob[2], t_opt[1:4], 91_000_000, 200_000_000]).astype(np.int64)
     meas = Measurements(t_robot_ns=t_rob, q_encoder=np.zeros((t_rob.size, 6)), t_optical_ns=t_opt,
                         v_optical=np.zeros((t_opt.size, 2)), t_imu_ns=t_imu, f_imu=np.zeros((t_imu.size, 3)))
     t, kind, idx, robot, dropped = merge_events(meas, EKFSettings())
-    ts = np.r_[t_rob, t_opt, t_imu]
-    ks = np.r_[np.zeros(t_rob.size), np.ones(t_opt.size), np.full(t_imu.size, 2)].astype(np.int64)
-    ix = np.r_[np.arange(t_rob.size), np.arange(t_opt.size), np.arange(t_imu.size)]
+    inside = [(ts >= t_rob[0]) & (ts <= t_rob[-1]) for ts in (t_rob, t_opt, t_imu)]
+    ts = np.r_[t_rob, t_opt[inside[1]], t_imu[inside[2]]]
+    ks = np.r_[np.zeros(t_rob.size), np.ones(inside[1].sum()), np.full(inside[2].sum(), 2)].astype(np.int64)
+    ix = np.r_[np.arange(t_rob.size), np.nonzero(inside[1])[0], np.nonzero(inside[2])[0]]
     order = np.lexsort((ix, np.array([2, 1, 0])[ks], ts))
     assert np.array_equal(t, ts[order]) and np.array_equal(kind, ks[order]) and np.array_equal(idx, ix[order])
-    assert dropped == 0 and np.array_equal(robot, np.searchsorted(t_rob, t, side="right") - 1)
+    assert dropped == 5 == t_opt.size + t_imu.size - inside[1].sum() - inside[2].sum()
+    assert np.array_equal(robot, np.searchsorted(t_rob, t, side="right") - 1)
+    only_robot = merge_events(meas, EKFSettings(use_optical=False, use_imu=False))
+    assert np.array_equal(only_robot[0], t_rob) and only_robot[4] == 0
+
+
+@pytest.mark.parametrize("stream", ["robot", "optical", "imu"])
+def test_decreasing_timestamps_name_the_sensor_sample_and_time(stream):
+    from fusionctl.core.filters.ekf_problem import Measurements, merge_events
+    from fusionctl.errors import DataError
+
+    times = {name: np.arange(0, 50, 5, dtype=np.int64) * 1_000_000 for name in ("robot", "optical", "imu")}
+    times[stream][6] = times[stream][4]          # sample 6 earlier than sample 5
+    meas = Measurements(t_robot_ns=times["robot"], q_encoder=np.zeros((10, 6)), t_optical_ns=times["optical"],
+                        v_optical=np.zeros((10, 2)), t_imu_ns=times["imu"], f_imu=np.zeros((10, 3)))
+    name = {"robot": "encoder"}.get(stream, stream)
+    with pytest.raises(DataError, match=f"{name} timestamps decrease at sample 6") as err:
+        merge_events(meas, EKFSettings())
+    assert err.value.time_s == pytest.approx(0.020)
+
+
+def test_the_nis_summary_is_numpys_columns_counts_and_means():
+    """Against the numpy formulas it replaces: the NIS of each sensor at the robot row closing
+    its interval (searchsorted left; a later event of a row wins), np.nanmean, the counts."""
+    from fusionctl.core.filters.ekf_compiled import nis_summary
+
+    t_rob = np.cumsum(RNG.integers(0, 3, 60)).astype(np.int64) * 1000     # repeated times too
+    ev_t = np.sort(RNG.integers(t_rob[0], t_rob[-1] + 1, 400)).astype(np.int64)
+    kind = RNG.integers(0, 3, ev_t.size)
+    nis = RNG.chisquare(4, ev_t.size)
+    nis[RNG.random(ev_t.size) < 0.2] = np.nan
+    nis[[7, 99]] = np.inf
+    accepted = np.isfinite(nis) & (RNG.random(ev_t.size) < 0.8)
+    gate = 6.0
+    columns, by_sensor, counts = nis_summary(ev_t, kind, t_rob, nis, accepted, gate)
+    row = np.minimum(np.searchsorted(t_rob, ev_t, side="left"), t_rob.size - 1)
+    for k in range(3):
+        mask = kind == k
+        tried = mask & np.isfinite(nis)
+        want = np.full(t_rob.size, np.nan)
+        want[row[tried]] = nis[tried]
+        assert np.array_equal(columns[k], want, equal_nan=True)
+        assert counts[k].tolist() == [mask.sum(), (mask & ~np.isnan(nis)).sum(), tried.sum(),
+                                      (tried & accepted).sum(), (tried & (nis > gate)).sum() if k == 0 else 0]
+        mean = np.add.reduce(by_sensor[k, :counts[k, 0]]) / counts[k, 1]
+        assert mean == np.nanmean(nis[mask]) or (np.isinf(mean) and np.isinf(np.nanmean(nis[mask])))
 
 
 def test_the_chain_is_kept_per_model_object(kin):

@@ -34,6 +34,7 @@ from fusionctl.core.filters.ekf_compiled import (
     SENSOR_ENCODER,
     SENSOR_IMU,
     SENSOR_OPTICAL,
+    nis_summary,
 )
 from fusionctl.core.filters.ekf_models import (
     SENSOR_NAMES,
@@ -194,12 +195,16 @@ def run_ekf(meas: Measurements, kin: RobotKinematics, settings: EKFSettings | No
         tr = ekf_fast.run_fast(pb, kin, s, keep_all=smooth)
         # without RTS the compiled loop keeps the link-side covariance itself (no (N, n, n) copy)
         x_rob, P_rob = ekf_fast.rts_fast(pb, tr) if smooth else (tr.x_robot, None)
-    return _result(pb, s, tr, x_rob, P_rob, backend)
+    return build_result(pb, s, tr, x_rob, P_rob, backend)
 
 
-def _result(pb: Problem, s: EKFSettings, tr: Trace, x_rob: np.ndarray, P_rob: np.ndarray | None,
+def build_result(pb: Problem, s: EKFSettings, tr: Trace, x_rob: np.ndarray, P_rob: np.ndarray | None,
             backend: str) -> EKFResult:
-    """The EKFResult of a run; ``P_rob`` None: the link-side covariance is the trace's ``P_link``."""
+    """The EKFResult of a back-end's trace and the robot rows' (x, P) (smoothed with RTS).
+
+    ``P_rob`` None: the link-side covariance is the trace's ``P_link`` (the fast loop's). The
+    per-sensor NIS columns, counts and means by the compiled ``ekf_compiled.nis_summary``.
+    """
     N = pb.z_enc.shape[0]
     t = np.asarray(pb.ev_t[pb.ev_kind == SENSOR_ENCODER])
     # link side q_l = q + delta and its covariance (the fast loop sums P_link in the same order)
@@ -212,21 +217,17 @@ def _result(pb: Problem, s: EKFSettings, tr: Trace, x_rob: np.ndarray, P_rob: np
         P_link = P_rob[:, 0:6, 0:6].copy()
         if pb.layout.elastic:
             P_link += P_rob[:, 18:24, 18:24] + P_rob[:, 0:6, 18:24] + P_rob[:, 18:24, 0:6]
-    row = np.minimum(np.searchsorted(t, pb.ev_t, side="left"), N - 1)   # the robot row closing each interval
-    finite = np.isfinite(tr.nis)
+    columns, by_sensor, counts = nis_summary(pb.ev_t, pb.ev_kind, t, tr.nis, tr.accepted,
+                                             float(pb.gate[SENSOR_ENCODER]))
     nis, gated, updates, mean_nis = {}, {}, {}, {}
     for kind, name in enumerate(SENSOR_NAMES):
-        mask = pb.ev_kind == kind
-        col = np.full(N, np.nan)
-        attempted = mask & finite
-        col[row[attempted]] = tr.nis[attempted]
-        nis[name] = col
-        n_attempted = int(attempted.sum())
-        updates[name] = int((attempted & tr.accepted).sum())
-        gated[name] = n_attempted - updates[name]
-        mean_nis[name] = float(np.nanmean(tr.nis[mask])) if n_attempted else None
-    enc = (pb.ev_kind == SENSOR_ENCODER) & finite
-    beyond = int((tr.nis[enc] > pb.gate[SENSOR_ENCODER]).sum()) if pb.gate[SENSOR_ENCODER] >= 0 else 0
+        events, not_nan, attempted, applied, _ = counts[kind].tolist()
+        nis[name] = columns[kind]
+        updates[name] = applied
+        gated[name] = attempted - applied
+        # np.nanmean's arithmetic: the sum of the NIS with NaN as 0, over the count of non-NaN
+        mean_nis[name] = float(np.add.reduce(by_sensor[kind, :events]) / not_nan) if attempted else None
+    beyond = int(counts[SENSOR_ENCODER, 4])
     info = {"backend": backend, "events": int(pb.ev_t.size), "state_dim": pb.n,
             "updates": updates, "gated": gated, "encoder_nis_beyond_gate": beyond,
             "dropped_outside_robot_span": pb.dropped, "mean_nis": mean_nis,
@@ -249,5 +250,5 @@ def tcp_from_result(res: EKFResult, kin: RobotKinematics, frame: str = "tool") -
 
 # the inputs and the prepared problem live in ekf_problem (shared with the compiled back-end)
 __all__ = ["BACKENDS", "RTS_MEMORY_LIMIT", "EKFResult", "EKFSettings", "FilterDivergence", "Measurements",
-           "Problem", "Trace", "link_matrices", "merge_events", "prepare", "process_matrices", "run_ekf",
+           "Problem", "Trace", "build_result", "link_matrices", "merge_events", "prepare", "process_matrices", "run_ekf",
            "run_reference", "rts_reference", "tcp_from_result"]

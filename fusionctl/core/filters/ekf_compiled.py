@@ -1391,6 +1391,121 @@ def _rts(ev_t, ev_kind, ev_idx, ev_robot, process, jerk_psd, dyn_a0, dyn_aq, dyn
 
 
 
+# --- the event merge and the per-sensor NIS summary (both back-ends) --------------------------
+
+@_compiled(inline=True)
+def _first_decrease(t):
+    """Index of the first sample earlier than its predecessor, -1 when t is non-decreasing."""
+    for k in range(1, t.shape[0]):
+        if t[k] < t[k - 1]:
+            return k
+    return -1
+
+
+@_compiled
+def merge_streams(t_robot, t_optical, t_imu):
+    """Merge the sensors' sample times (int64 ns, each non-decreasing) into one event stream.
+
+    Returns (ev_t, ev_kind, ev_idx, ev_robot, dropped, bad): the events ordered by time, then
+    IMU, optical, encoder at equal times (so the robot row has seen every sample up to it),
+    then sample index (the order of ``np.lexsort((idx, tie, t))``); ev_idx the index into that
+    sensor's samples, ev_robot the last robot sample at or before the event
+    (``searchsorted(t_robot, t, "right") - 1``); optical and IMU samples outside
+    [t_robot[0], t_robot[-1]] are left out and counted in ``dropped``. ``bad`` (3,): per sensor
+    (encoder, optical, IMU) the first sample whose time decreases, -1 if none; when any is
+    set, nothing is merged (empty arrays). t_robot must not be empty. One linear pass.
+    """
+    bad = np.full(3, -1, np.int64)
+    bad[SENSOR_ENCODER] = _first_decrease(t_robot)
+    bad[SENSOR_OPTICAL] = _first_decrease(t_optical)
+    bad[SENSOR_IMU] = _first_decrease(t_imu)
+    N = t_robot.shape[0]
+    if bad[0] >= 0 or bad[1] >= 0 or bad[2] >= 0:
+        N = 0
+    o0, o1, i0, i1 = 0, 0, 0, 0
+    if N > 0:
+        lo, hi = t_robot[0], t_robot[N - 1]
+        o0 = np.searchsorted(t_optical, lo, side="left")
+        o1 = max(o0, np.searchsorted(t_optical, hi, side="right"))
+        i0 = np.searchsorted(t_imu, lo, side="left")
+        i1 = max(i0, np.searchsorted(t_imu, hi, side="right"))
+    dropped = (t_optical.shape[0] - (o1 - o0) + t_imu.shape[0] - (i1 - i0)) if N > 0 else 0
+    E = N + (o1 - o0) + (i1 - i0)
+    ev_t = np.empty(E, np.int64)
+    ev_kind = np.empty(E, np.int64)
+    ev_idx = np.empty(E, np.int64)
+    ev_robot = np.empty(E, np.int64)
+    r, o, i, last = 0, o0, i0, 0
+    for e in range(E):
+        # the earliest next sample; at equal times IMU, then optical, then encoder
+        kind = -1
+        t = np.int64(0)
+        if i < i1:
+            kind = SENSOR_IMU
+            t = t_imu[i]
+        if o < o1 and (kind < 0 or t_optical[o] < t):
+            kind = SENSOR_OPTICAL
+            t = t_optical[o]
+        if r < N and (kind < 0 or t_robot[r] < t):
+            kind = SENSOR_ENCODER
+            t = t_robot[r]
+        if kind == SENSOR_IMU:
+            ev_idx[e] = i
+            i += 1
+        elif kind == SENSOR_OPTICAL:
+            ev_idx[e] = o
+            o += 1
+        else:
+            ev_idx[e] = r
+            r += 1
+        ev_t[e] = t
+        ev_kind[e] = kind
+        while last + 1 < N and t_robot[last + 1] <= t:
+            last += 1
+        ev_robot[e] = last
+    return ev_t, ev_kind, ev_idx, ev_robot, dropped, bad
+
+
+@_compiled
+def nis_summary(ev_t, ev_kind, t_robot, nis, accepted, gate_encoder):
+    """The per-sensor NIS columns and counts of a run, from each event's NIS (NaN: no update tried).
+
+    Returns (columns, by_sensor, counts). columns (3, N): per sensor the NIS at the robot row
+    closing each event's interval (the first robot row at or after it, the last row at most;
+    a later event of the same row overwrites), NaN where that sensor had none. by_sensor
+    (3, E): each sensor's NIS in event order, NaN as 0 (numpy's nanmean sums that array;
+    counts[k, 0] of row k are used). counts (3, 5) int64 per sensor: events, NIS not NaN,
+    NIS finite (updates tried), tried and accepted, encoder NIS beyond the gate (row 0, when
+    gate_encoder >= 0).
+    """
+    N = t_robot.shape[0]
+    E = ev_t.shape[0]
+    columns = np.full((3, N), np.nan)
+    by_sensor = np.zeros((3, E))
+    counts = np.zeros((3, 5), np.int64)
+    row = 0
+    for e in range(E):
+        while row < N and t_robot[row] < ev_t[e]:
+            row += 1
+        kind = ev_kind[e]
+        v = nis[e]
+        k = counts[kind, 0]
+        counts[kind, 0] = k + 1
+        if np.isnan(v):
+            continue
+        by_sensor[kind, k] = v
+        counts[kind, 1] += 1
+        if not np.isfinite(v):
+            continue
+        columns[kind, min(row, N - 1)] = v
+        counts[kind, 2] += 1
+        if accepted[e]:
+            counts[kind, 3] += 1
+        if kind == SENSOR_ENCODER and gate_encoder >= 0.0 and v > gate_encoder:
+            counts[kind, 4] += 1
+    return columns, by_sensor, counts
+
+
 # --- the arithmetic floor (benchmark) ---------------------------------------------------------
 
 @_compiled

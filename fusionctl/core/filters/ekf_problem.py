@@ -24,6 +24,7 @@ from fusionctl.core.filters.ekf_compiled import (
     SENSOR_OPTICAL,
     build_process,
     link_map,
+    merge_streams,
 )
 from fusionctl.core.filters.ekf_models import (
     SENSOR_NAMES,
@@ -35,10 +36,6 @@ from fusionctl.core.filters.ekf_models import (
 from fusionctl.core.kinematics import RobotKinematics
 from fusionctl.core.robot import N_JOINTS
 from fusionctl.errors import DataError, FusionError
-
-# tie order at equal timestamps: IMU, optical, encoder (the robot row sees all of them)
-_TIE_ORDER = {SENSOR_IMU: 0, SENSOR_OPTICAL: 1, SENSOR_ENCODER: 2}
-
 
 class FilterDivergence(FusionError):
     """The filter diverged (non-finite state, covariance not positive definite, lost track)."""
@@ -160,14 +157,6 @@ class Problem:
     dropped: int              # samples outside the robot stream's span
 
 
-def _sorted_check(t: np.ndarray, name: str) -> None:
-    if t.ndim != 1:
-        raise ValueError(f"{name} timestamps must be 1-D")
-    if t.size > 1 and (np.diff(t) < 0).any():
-        k = int(np.argmax(np.diff(t) < 0)) + 1
-        raise DataError(f"{name} timestamps decrease at sample {k}", time_s=float(t[k]) * 1e-9)
-
-
 @lru_cache(maxsize=64)
 def _gate(p: float, m: int) -> float:
     """The chi-square gate: the p quantile with m degrees of freedom (inf: no gating)."""
@@ -175,37 +164,27 @@ def _gate(p: float, m: int) -> float:
 
 
 def merge_events(meas: Measurements, settings: EKFSettings) -> tuple[np.ndarray, ...]:
-    """Merged (t, kind, idx, robot index) of the samples the filter uses, and how many were dropped."""
-    tr = np.asarray(meas.t_robot_ns, np.int64)
-    parts = [(tr, SENSOR_ENCODER)]   # the robot rows define the output even without encoder updates
-    if settings.use_optical and len(meas.t_optical_ns):
-        parts.append((np.asarray(meas.t_optical_ns, np.int64), SENSOR_OPTICAL))
-    if settings.use_imu and len(meas.t_imu_ns):
-        parts.append((np.asarray(meas.t_imu_ns, np.int64), SENSOR_IMU))
-    ts, kinds, idxs = [], [], []
-    dropped = 0
-    for t, kind in parts:
-        _sorted_check(t, SENSOR_NAMES[kind])
-        keep = (t >= tr[0]) & (t <= tr[-1])
-        dropped += int((~keep).sum())
-        idx = np.nonzero(keep)[0]
-        ts.append(t[idx])
-        kinds.append(np.full(idx.size, kind, np.int64))
-        idxs.append(idx.astype(np.int64))
-    t = np.concatenate(ts)
-    kind = np.concatenate(kinds)
-    idx = np.concatenate(idxs)
-    tie = np.array([_TIE_ORDER[k] for k in range(3)])[kind]
-    if -(2**61) < tr[0] and tr[-1] < 2**61:
-        # the order of lexsort((idx, tie, t)): a stable sort by t, then the tie rank (each
-        # sensor's samples come in index order; all lie in [tr[0], tr[-1]], so the key cannot
-        # overflow), and the stable sort merges the few sorted runs in linear time
-        order = np.argsort(t * 4 + tie, kind="stable")
-    else:
-        order = np.lexsort((idx, tie, t))
-    t, kind, idx = t[order], kind[order], idx[order]
-    robot = np.searchsorted(tr, t, side="right") - 1
-    return t, kind, idx, robot.astype(np.int64), dropped
+    """Merged (t, kind, idx, robot index) of the samples the filter uses, and how many were dropped.
+
+    Ordered by time, then IMU, optical, encoder at equal times, then sample index; optical and
+    IMU samples outside the robot stream's span are dropped (``ekf_compiled.merge_streams``).
+    DataError naming the sensor when its timestamps decrease.
+    """
+    none = np.zeros(0, np.int64)
+    streams = [np.asarray(meas.t_robot_ns, np.int64),   # the robot rows define the output even without encoder updates
+               np.asarray(meas.t_optical_ns, np.int64) if settings.use_optical else none,
+               np.asarray(meas.t_imu_ns, np.int64) if settings.use_imu else none]
+    for kind, t in enumerate(streams):
+        if t.ndim != 1:
+            raise ValueError(f"{SENSOR_NAMES[kind]} timestamps must be 1-D")
+    if streams[SENSOR_ENCODER].size == 0:
+        raise FilterDivergence("the robot stream needs at least two samples")
+    t, kind, idx, robot, dropped, bad = merge_streams(*streams)
+    for k in (SENSOR_ENCODER, SENSOR_OPTICAL, SENSOR_IMU):
+        if bad[k] >= 0:
+            raise DataError(f"{SENSOR_NAMES[k]} timestamps decrease at sample {bad[k]}",
+                            time_s=float(streams[k][bad[k]]) * 1e-9)
+    return t, kind, idx, robot, int(dropped)
 
 
 def prepare(meas: Measurements, kin: RobotKinematics, s: EKFSettings) -> Problem:
