@@ -205,8 +205,7 @@ def build_result(pb: Problem, s: EKFSettings, tr: Trace, x_rob: np.ndarray, P_ro
     ``P_rob`` None: the link-side covariance is the trace's ``P_link`` (the fast loop's). The
     per-sensor NIS columns, counts and means by the compiled ``ekf_compiled.nis_summary``.
     """
-    N = pb.z_enc.shape[0]
-    t = np.asarray(pb.ev_t[pb.ev_kind == SENSOR_ENCODER])
+    t = pb.t_robot.copy()
     # link side q_l = q + delta and its covariance (the fast loop sums P_link in the same order)
     q_link = x_rob[:, 0:6].copy()
     if pb.layout.elastic:

@@ -1321,22 +1321,30 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
                         return LOST, e
                 else:
                     rejected = max(0, rejected - 1)
+        # the checks as and-reductions without early exits (they vectorise); v - v == 0
+        # exactly when v is finite
+        finite = True
         for i in range(n):
-            if not np.isfinite(x[i]):
-                return NOT_FINITE, e
+            finite &= x[i] - x[i] == 0.0
+        if not finite:
+            return NOT_FINITE, e
         if kind == SENSOR_ENCODER:
             # variances every time, the full Cholesky every PD_EVERY encoder rows (and the last)
+            positive = True
             for i in range(n):
-                if not (P[i, i] > 0.0) or not np.isfinite(P[i, i]):
-                    return BAD_P, e
+                positive &= (P[i, i] > 0.0) & (P[i, i] - P[i, i] == 0.0)
+            if not positive:
+                return BAD_P, e
             if idx % PD_EVERY == 0 or idx == x_robot.shape[0] - 1:
                 for i in range(n):
                     for j in range(n):
-                        if not np.isfinite(P[i, j]):
-                            return NOT_FINITE, e
+                        finite &= P[i, j] - P[i, j] == 0.0
+                if not finite:
+                    return NOT_FINITE, e
                 if not _is_pd(P, work):
                     return BAD_P, e
-            x_robot[idx] = x
+            for i in range(n):
+                x_robot[idx, i] = x[i]
             if i_delta < 0:
                 for a in range(6):
                     for c in range(6):

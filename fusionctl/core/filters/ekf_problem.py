@@ -125,6 +125,7 @@ class Problem:
 
     n: int
     layout: StateLayout
+    t_robot: np.ndarray       # (N,) int64 the robot rows' times (the output's)
     ev_t: np.ndarray          # (E,) int64
     ev_kind: np.ndarray       # (E,) int64 sensor id
     ev_idx: np.ndarray        # (E,) index into that sensor's samples
@@ -163,6 +164,38 @@ def _gate(p: float, m: int) -> float:
     return np.inf if p >= 1.0 else float(chi2.ppf(p, m))
 
 
+@lru_cache(maxsize=32)
+def _settings_arrays(s: EKFSettings) -> tuple[np.ndarray, ...]:
+    """(R_enc, R_opt, R_imu, gate, P0, jerk_psd, el_psd) of the settings, checked once per
+    settings (``prepare`` hands out copies). FilterDivergence when a variance is not positive
+    and finite in double precision. The elastic model's compliance is checked by ``prepare``.
+    """
+    layout = s.layout
+    k_os = len(s.optical_frames)
+    R_opt = np.diag(np.tile([s.sigma_optical**2, s.sigma_optical_z**2], k_os))
+    gate = np.array([_gate(s.gate_probability, N_JOINTS), _gate(s.gate_probability, 2 * k_os),
+                     _gate(s.gate_probability, 3)])
+    if not s.use_encoder:
+        gate[SENSOR_ENCODER] = -1.0          # marks "no encoder updates"
+    with np.errstate(over="ignore", under="ignore"):
+        p0 = np.square(np.concatenate([np.full(6, s.sigma0_q), np.full(6, s.sigma0_qd), np.full(6, s.sigma0_qdd)]))
+        if layout.elastic:
+            elastic_joint = np.asarray(s.compliance, float) > 0
+            sd = np.where(elastic_joint, s.sigma0_delta, 1e-12)
+            p0 = np.concatenate([p0, np.square(sd), np.square(np.where(elastic_joint, 10 * sd, 1e-12))])
+        if layout.imu_bias:
+            p0 = np.concatenate([p0, np.square(np.full(3, s.bias_sigma0))])
+        noise = [np.square(np.asarray(v, float)) for v in (s.sigma_encoder, s.sigma_optical, s.sigma_optical_z,
+                                                          s.sigma_imu)]
+    jerk_psd = np.asarray(s.jerk_psd, float)
+    for name, v in (("initial covariance", p0), ("measurement noise", np.concatenate([np.ravel(a) for a in noise])),
+                    ("jerk_psd", jerk_psd)):
+        if not (np.all(np.isfinite(v)) and np.all(v > 0)):
+            raise FilterDivergence(f"the {name} is not positive and finite in double precision")
+    return (np.diag(np.asarray(s.sigma_encoder, float) ** 2), R_opt, np.diag(np.asarray(s.sigma_imu, float) ** 2),
+            gate, np.diag(p0), jerk_psd, np.asarray(s.elastic_psd, float))
+
+
 def merge_events(meas: Measurements, settings: EKFSettings) -> tuple[np.ndarray, ...]:
     """Merged (t, kind, idx, robot index) of the samples the filter uses, and how many were dropped.
 
@@ -198,19 +231,13 @@ def prepare(meas: Measurements, kin: RobotKinematics, s: EKFSettings) -> Problem
     if q.shape != (tr.size, N_JOINTS):
         raise ValueError(f"q_encoder must have shape ({tr.size}, 6), got {q.shape}")
     qd = np.zeros_like(q) if meas.qd_encoder is None else np.asarray(meas.qd_encoder, float)
-    qdd = np.zeros_like(q) if meas.qdd_encoder is None else np.asarray(meas.qdd_encoder, float)
+    qdd0 = np.zeros(N_JOINTS) if meas.qdd_encoder is None else np.asarray(meas.qdd_encoder, float)[0]
     ev_t, ev_kind, ev_idx, ev_robot, dropped = merge_events(meas, s)
 
     k_os = len(s.optical_frames)
     v = np.asarray(meas.v_optical, float).reshape(-1, k_os) if len(meas.t_optical_ns) else np.zeros((0, k_os))
     z_opt = np.zeros((v.shape[0], 2 * k_os))
     z_opt[:, 0::2] = v                      # z components stay 0: planar motion pseudo-measurement
-    R_opt = np.diag(np.tile([s.sigma_optical**2, s.sigma_optical_z**2], k_os))
-
-    gate = np.array([_gate(s.gate_probability, N_JOINTS), _gate(s.gate_probability, 2 * k_os),
-                     _gate(s.gate_probability, 3)])
-    if not s.use_encoder:
-        gate[SENSOR_ENCODER] = -1.0          # marks "no encoder updates"
 
     N = tr.size
     process = {"jerk": PROCESS_JERK, "dynamics": PROCESS_DYNAMICS}[s.process]
@@ -256,34 +283,25 @@ def prepare(meas: Measurements, kin: RobotKinematics, s: EKFSettings) -> Problem
         el_w2[:, elastic_joint] = (np.diagonal(np.linalg.inv(el_m0), axis1=1, axis2=2)[:, elastic_joint]
                                    / el_c[elastic_joint])
 
+    try:
+        cached = _settings_arrays(s)
+    except TypeError:   # settings holding a list (unhashable): not cached
+        cached = _settings_arrays.__wrapped__(s)
+    R_enc, R_opt, R_imu, gate, P0, jerk_psd, el_psd = (a.copy() for a in cached)
     x0 = np.zeros(n)
     x0[0:6] = q[0]
     x0[6:12] = qd[0]
-    x0[12:18] = qdd[0]
-    with np.errstate(over="ignore", under="ignore"):
-        p0 = np.square(np.concatenate([np.full(6, s.sigma0_q), np.full(6, s.sigma0_qd), np.full(6, s.sigma0_qdd)]))
+    x0[12:18] = qdd0
     if layout.elastic:
         # start at the quasi-static deflection delta* = -c (n0 + M0 qdd0), at rest
-        x0[18:24] = -el_c * (el_n0[0] + el_m0[0] @ qdd[0])
-        sd = np.where(elastic_joint, s.sigma0_delta, 1e-12)
-        p0 = np.concatenate([p0, np.square(sd), np.square(np.where(elastic_joint, 10 * sd, 1e-12))])
-    if layout.imu_bias:
-        p0 = np.concatenate([p0, np.square(np.full(3, s.bias_sigma0))])
-    with np.errstate(over="ignore", under="ignore"):
-        noise = [np.square(np.asarray(v, float)) for v in (s.sigma_encoder, s.sigma_optical, s.sigma_optical_z,
-                                                          s.sigma_imu)]
-    for name, v in (("initial covariance", p0), ("measurement noise", np.concatenate([np.ravel(a) for a in noise])),
-                    ("jerk_psd", np.asarray(s.jerk_psd, float))):
-        if not (np.all(np.isfinite(v)) and np.all(v > 0)):
-            raise FilterDivergence(f"the {name} is not positive and finite in double precision")
+        x0[18:24] = -el_c * (el_n0[0] + el_m0[0] @ qdd0)
     return Problem(
-        n=n, layout=layout, ev_t=ev_t, ev_kind=ev_kind, ev_idx=ev_idx, ev_robot=ev_robot,
+        n=n, layout=layout, t_robot=tr, ev_t=ev_t, ev_kind=ev_kind, ev_idx=ev_idx, ev_robot=ev_robot,
         z_enc=np.ascontiguousarray(q), z_opt=z_opt, z_imu=np.asarray(meas.f_imu, float).reshape(-1, 3),
-        R_enc=np.diag(np.asarray(s.sigma_encoder, float) ** 2), R_opt=R_opt,
-        R_imu=np.diag(np.asarray(s.sigma_imu, float) ** 2), gate=gate, x0=x0, P0=np.diag(p0),
-        process=process, jerk_psd=np.asarray(s.jerk_psd, float), dyn_a0=dyn_a0, dyn_aq=dyn_aq,
+        R_enc=R_enc, R_opt=R_opt, R_imu=R_imu, gate=gate, x0=x0, P0=P0,
+        process=process, jerk_psd=jerk_psd, dyn_a0=dyn_a0, dyn_aq=dyn_aq,
         dyn_av=dyn_av, dyn_Q=dyn_Q, el_n0=el_n0, el_m0=el_m0,
-        el_w2=el_w2, el_zeta=float(s.elastic_zeta), el_c=el_c, el_psd=np.asarray(s.elastic_psd, float),
+        el_w2=el_w2, el_zeta=float(s.elastic_zeta), el_c=el_c, el_psd=el_psd,
         bias_psd=float(s.bias_psd), max_rejections=int(s.max_inconsistent_updates), dropped=dropped)
 
 
