@@ -34,6 +34,8 @@ from fusionctl.core.filters import ekf_fast
 from fusionctl.core.filters.ekf import (
     EKFSettings,
     Measurements,
+    build_result,
+    merge_events,
     prepare,
     run_ekf,
     tcp_from_result,
@@ -124,17 +126,24 @@ def run(quick: bool = False) -> dict:
     elastic = dataclasses.replace(settings, elastic=True, compliance=(4e-5,) * 3 + (2e-4,) * 3, imu_bias=True,
                                   jerk_psd=(10.0,) * 6)
     pb, pb_el = prepare(meas, kin, settings), prepare(meas, kin, elastic)
-    states = run_ekf(meas, kin, settings, "fast").x   # where the kinematics floor evaluates the sensors
+    # the floors' fixed H and output array, built once: the floor is the compiled pass alone
+    fl, fl_el = ekf_fast.floor_inputs(pb), ekf_fast.floor_inputs(pb_el)
+    trace = ekf_fast.run_fast(pb, kin, settings, keep_all=False)
+    states = trace.x_robot   # where the kinematics floor evaluates the sensors
     timed = {
         "fast": lambda: run_ekf(meas, kin, settings, "fast"),
         "loop": lambda: ekf_fast.run_fast(pb, kin, settings, keep_all=False),
-        "floor": lambda: ekf_fast.floor_pass(pb, joseph=False),
-        "floor_joseph": lambda: ekf_fast.floor_pass(pb, joseph=True),
+        "floor": lambda: ekf_fast.floor_pass(pb, joseph=False, inputs=fl),
+        "floor_joseph": lambda: ekf_fast.floor_pass(pb, joseph=True, inputs=fl),
         "kinematics": lambda: ekf_fast.kinematics_pass(pb, kin, settings, states),
+        # the end to end's parts outside the loop, each alone (see _parts)
+        "prepare": lambda: prepare(meas, kin, settings),
+        "merge": lambda: merge_events(meas, settings),
+        "result": lambda: build_result(pb, settings, trace, trace.x_robot, None, "fast"),
         "elastic_fast": lambda: run_ekf(meas, kin, elastic, "fast"),
         "elastic_loop": lambda: ekf_fast.run_fast(pb_el, kin, elastic, keep_all=False),
-        "elastic_floor": lambda: ekf_fast.floor_pass(pb_el, joseph=False),
-        "elastic_floor_joseph": lambda: ekf_fast.floor_pass(pb_el, joseph=True),
+        "elastic_floor": lambda: ekf_fast.floor_pass(pb_el, joseph=False, inputs=fl_el),
+        "elastic_floor_joseph": lambda: ekf_fast.floor_pass(pb_el, joseph=True, inputs=fl_el),
     }
     for fn in timed.values():   # compile or load the numba cache
         fn()
@@ -180,11 +189,27 @@ def run(quick: bool = False) -> dict:
         "kinematics_ms": round(best["kinematics"] * 1e3, 3),
         "floor_joseph_plus_kinematics_over_floor": round(needed / best["floor"], 2),
         "loop_time_over_floor_joseph_plus_kinematics": round(best["loop"] / needed, 2),
-        "python_around_loop_ms": round((best["fast"] - best["loop"]) * 1e3, 3)})
+        "python_around_loop_ms": round((best["fast"] - best["loop"]) * 1e3, 3),
+        "end_to_end_parts_ms": _parts(best)})
     out["max_tcp_difference_m"] = diff
     out["profile_us_per_event"] = profile
     out.update(_goals(best, eps, rounds))
     return out
+
+
+def _parts(best: dict) -> dict:
+    """Where the end to end's time goes (ms): its parts, each timed alone in the same rounds.
+
+    ``prepare`` (of it ``merge``, the event merge), the compiled ``loop`` with its glue
+    (``ekf_fast.run_fast``), ``result`` (``build_result``: NIS columns, counts, means);
+    ``unaccounted`` is the end to end minus the three: what the parts cost more in sequence
+    than alone (caches the loop evicts) and the timing noise.
+    """
+    parts = {name: best[name] * 1e3 for name in ("prepare", "merge", "loop", "result")}
+    parts["unaccounted"] = best["fast"] * 1e3 - parts["prepare"] - parts["loop"] - parts["result"]
+    parts["end_to_end"] = best["fast"] * 1e3
+    parts["floor"] = best["floor"] * 1e3
+    return {name: round(v, 3) for name, v in parts.items()}
 
 
 GOAL_FAST_EVENTS_PER_S = 300_000     # issue #17: the fast back-end end to end
@@ -243,9 +268,10 @@ def _profile(meas: Measurements, kin: RobotKinematics, settings: EKFSettings) ->
         pb = prepare(meas, kin, s)
         ekf_fast.run_fast(pb, kin, s, keep_all=False)
         states = ekf_fast.run_fast(pb, kin, s, keep_all=False).x_robot
+        fl = ekf_fast.floor_inputs(pb)
         t[name] = (_best(lambda pb=pb, s=s: ekf_fast.run_fast(pb, kin, s, keep_all=False), 5)[0],
-                   _best(lambda pb=pb: ekf_fast.floor_pass(pb, joseph=False), 5)[0],
-                   _best(lambda pb=pb: ekf_fast.floor_pass(pb, joseph=True), 5)[0],
+                   _best(lambda pb=pb, fl=fl: ekf_fast.floor_pass(pb, joseph=False, inputs=fl), 5)[0],
+                   _best(lambda pb=pb, fl=fl: ekf_fast.floor_pass(pb, joseph=True, inputs=fl), 5)[0],
                    _best(lambda pb=pb, s=s, x=states: ekf_fast.kinematics_pass(pb, kin, s, x), 5)[0])
         counts[name] = pb.ev_t.size
     out = {}

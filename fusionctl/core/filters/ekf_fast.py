@@ -97,12 +97,12 @@ def rts_fast(pb: Problem, tr: Trace) -> tuple[np.ndarray, np.ndarray]:
     return x_rob, P_rob
 
 
-def floor_pass(pb: Problem, joseph: bool) -> float:
-    """One pass of ``ekf_compiled.arithmetic_floor`` over the problem's events (for the benchmark).
+def floor_inputs(pb: Problem) -> tuple[np.ndarray, ...]:
+    """The fixed (H_enc, H_opt, H_imu) of :func:`floor_pass` and its output array (E, n).
 
-    H of each sensor is fixed, with the nonzero columns of the real one: the encoders'
-    unit rows; the optical rows on q, qd (and the deflections), the IMU rows on q, qd, qdd
-    (deflections, bias); values of order 1 from a fixed seed.
+    H of each sensor has the nonzero columns of the real one: the encoders' unit rows; the
+    optical rows on q, qd (and the deflections), the IMU rows on q, qd, qdd (deflections,
+    bias); values of order 1 from a fixed seed. Built once, outside the timed floor.
     """
     n = pb.n
     rng = np.random.default_rng(0)
@@ -119,7 +119,13 @@ def floor_pass(pb: Problem, joseph: bool) -> float:
     H_opt[:, opt_cols] = rng.uniform(-1.0, 1.0, (H_opt.shape[0], len(opt_cols)))
     H_imu = np.zeros((3, n))
     H_imu[:, imu_cols] = rng.uniform(-1.0, 1.0, (3, len(imu_cols)))
-    x_out = np.empty((pb.ev_t.size, n))
+    return H_enc, H_opt, H_imu, np.empty((pb.ev_t.size, n))
+
+
+def floor_pass(pb: Problem, joseph: bool, inputs: tuple[np.ndarray, ...] | None = None) -> float:
+    """One pass of ``ekf_compiled.arithmetic_floor`` over the problem's events (for the benchmark),
+    with the H of :func:`floor_inputs` (``inputs``: built once by it, else here)."""
+    H_enc, H_opt, H_imu, x_out = floor_inputs(pb) if inputs is None else inputs
     return arithmetic_floor(pb.ev_t, pb.ev_kind, H_enc, H_opt, H_imu, pb.R_enc, pb.R_opt, pb.R_imu, pb.P0,
                             pb.jerk_psd, joseph, x_out)
 
@@ -144,4 +150,4 @@ def kinematics_pass(pb: Problem, kin: RobotKinematics, s: EKFSettings, x_robot: 
                             *sensor_frames(kin, s), chain.gravity)
 
 
-__all__ = ["FilterDivergence", "floor_pass", "kinematics_pass", "rts_fast", "run_fast", "sensor_frames"]
+__all__ = ["FilterDivergence", "floor_inputs", "floor_pass", "kinematics_pass", "rts_fast", "run_fast", "sensor_frames"]
