@@ -418,3 +418,16 @@ def test_the_chain_is_kept_per_model_object(kin):
     other = RobotKinematics(load_robot("ur5e"), tool=load_tool())
     b = ekf_fast.chain_of(other)
     assert b is not a and np.array_equal(b.Rj, a.Rj) and sorted(b.frames) == sorted(a.frames)
+
+
+def test_prepare_hands_out_its_own_copies_of_the_settings_arrays(kin):
+    """The settings' arrays are built once per settings; each problem gets copies, and settings
+    holding a list (unhashable) are prepared without the cache."""
+    meas, _ = synthetic_run(kin, duration_s=0.2, seed=6)
+    s = EKFSettings()
+    a = prepare(meas, kin, s)
+    a.P0[0, 0] = a.R_enc[0, 0] = a.gate[0] = -1.0
+    b = prepare(meas, kin, s)
+    assert b.P0[0, 0] == s.sigma0_q**2 and b.R_enc[0, 0] == s.sigma_encoder[0] ** 2 and b.gate[0] > 0
+    listed = prepare(meas, kin, dataclasses.replace(s, sigma_encoder=list(s.sigma_encoder)))
+    assert listed.R_enc.tobytes() == b.R_enc.tobytes()
