@@ -1,24 +1,26 @@
 """EKF events per second: the fast (compiled) back-end, its arithmetic floor, the filterpy reference.
 
-All run the paper's model (ekf defaults, encoders + optical + IMU) on the same simulated
-run (triangle at 150 mm/s, simulated and ingested into a temporary folder; synthetic
-data when the simulator is not available) in one process. The floor
-(``ekf_fast.floor_pass``) is the filter's bare matrix algebra on the same events: the
-constant-jerk predict by per-joint 3x3 blocks and an update of each sensor's size with a
-fixed H, as the minimal ``P - U^T U`` and with the Joseph form the back-end keeps; no
-Jacobians, gating, checks or stored trace. The sensor kinematics the filter cannot skip
-(``ekf_fast.kinematics_pass``: each optical and IMU event's measurement function and
-Jacobian) are timed alone too: the Joseph floor plus them is what the loop can reach. The compiled code is warmed up first (numba
+All run the paper's model (ekf defaults, encoders + optical + IMU) on the same simulated run
+(triangle at 150 mm/s, simulated and ingested into a temporary folder; synthetic data when
+the simulator is not available) in one process. The floor (``ekf_fast.floor_pass``) is the
+filter's bare matrix algebra on the same events: the constant-jerk predict by per-joint 3x3
+blocks and an update of each sensor's size with a fixed H, as the minimal ``P - U^T U`` and
+with the Joseph form the back-end keeps; no Jacobians, gating, checks or stored trace; its H
+and output array are built once (``ekf_fast.floor_inputs``), so the floor is the compiled
+pass alone. The sensor kinematics the filter cannot skip (``ekf_fast.kinematics_pass``: each
+optical and IMU event's measurement function and Jacobian) are timed alone too: the Joseph
+floor plus them is what the loop can reach. The compiled code is warmed up first (numba
 compiles or loads its cache); then rounds (3, quick 2), each timing the fast back-end
 (``run_ekf``, and its compiled loop alone on the prepared problem), the floors (best of
-``REPEATS`` each) and the reference once, alternating so that all see the same load of a shared
-machine; the best of each counts, and the per-round ratios show the spread. The elastic
-model (33 states) is timed the same way against its own floor. Figures: events/s, the
-ratios loop/floor and fast/reference, the real-time factor for 500 Hz robot data (data
+``REPEATS`` each) and the reference once, alternating so that all see the same load of a
+shared machine; the best of each counts, and the per-round ratios show the spread. The
+elastic model (33 states) is timed the same way against its own floor. Figures: events/s,
+the ratios loop/floor and fast/reference, the real-time factor for 500 Hz robot data (data
 seconds per CPU second), the largest TCP difference between the back-ends, a profile
-(microseconds per event of each sensor, loop and floors), and issue #17's goals (``goal_*``),
-each printed beside the same-run baseline it is judged against. All times are CPU times of
-the process (see ``_best``).
+(microseconds per event of each sensor, loop and floors), the end to end's parts
+(``prepare``, ``merge``, ``loop``, ``result`` each alone, and what their sum leaves), and
+issue #17's goals (``goal_*``), each printed beside the same-run baseline it is judged
+against. All times are CPU times of the process (see ``_best``).
 """
 
 from __future__ import annotations
@@ -242,6 +244,8 @@ def _goals(best: dict, eps: dict, rounds: list[dict]) -> dict:
                                    f"Joseph floor {eps['floor_joseph']}"),
         "goal_fast_within_floor": (f"end to end {e2e:.2f}x the floor of this run, the loop alone {loop:.2f}x "
                                    f"(goal <= {GOAL_TIME_OVER_FLOOR}): {met(e2e <= GOAL_TIME_OVER_FLOOR)}; "
+                                   f"around the loop {(best['fast'] - best['loop']) * 1e3:.2f} ms "
+                                   f"(end_to_end_parts_ms); "
                                    f"the Joseph update the back-end keeps is {joseph:.2f}x the floor by itself, "
                                    f"the loop {best['loop'] / best['floor_joseph']:.2f}x that; the Joseph floor plus "
                                    f"the sensor kinematics alone (no H assembly, gating, checks) {needed:.2f}x "
