@@ -431,3 +431,30 @@ def test_prepare_hands_out_its_own_copies_of_the_settings_arrays(kin):
     assert b.P0[0, 0] == s.sigma0_q**2 and b.R_enc[0, 0] == s.sigma_encoder[0] ** 2 and b.gate[0] > 0
     listed = prepare(meas, kin, dataclasses.replace(s, sigma_encoder=list(s.sigma_encoder)))
     assert listed.R_enc.tobytes() == b.R_enc.tobytes()
+
+
+@pytest.mark.parametrize("n", [18, 33])
+def test_an_update_over_structural_columns_gives_the_bits_of_the_nonzero_ones(n):
+    """The rigid optical update runs over its structural columns (q, qd) given, not those found
+    nonzero in H: a column of zeros among them (or zeros of either sign in P) changes no bit."""
+    m = 4
+    R = np.diag(RNG.uniform(1e-6, 1e-4, m))
+    for trial in range(20):
+        H = np.zeros((m, n))
+        H[:, :12] = RNG.normal(size=(m, 12))
+        H[:, trial % 12] = 0.0                       # a structural column that is all zero here
+        if trial % 2:
+            H[1, 3] = -0.0
+        P = _spd(n)
+        P[2, 7] = P[7, 2] = -0.0 if trial % 3 else 0.0
+        x = RNG.normal(size=n) * 0.01
+        h = H @ x
+        z = h + RNG.normal(size=m) * 1e-3
+        out = []
+        for n_fixed in (0, 12):
+            ws = _workspaces(n)
+            ws[0][:12] = np.arange(12)
+            xn, Pn, nis = x.copy(), P.copy(), np.empty(1)
+            assert _update(xn, Pn, H, h, z, R, np.inf, nis, *ws, False, False, n_fixed) == 1
+            out.append((xn.tobytes(), Pn.tobytes(), nis.tobytes()))
+        assert out[0] == out[1]

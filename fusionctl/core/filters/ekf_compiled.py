@@ -800,10 +800,14 @@ def _joseph(P, m, L, U, KT, E, always):
 
 
 @_compiled(inline=True)
-def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, unit):
+def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, unit, n_fixed=0):
     """Gate and (when accepted, or ``force``) apply one update with H of m rows (m <= 6).
 
     ``unit``: H is [I 0] (the encoders), the innovation by :func:`_innovation_unit`.
+    ``n_fixed`` > 0: the products run over the columns hc[:n_fixed] given (H's structural
+    nonzeros, a superset of its nonzero columns) instead of those found in H; the same bits,
+    as :func:`_innovation` skips H's zeros in HP and a column of zeros adds only exact
+    zero products to S (tested).
 
     HP = H P, S = HP H^T + R = L L^T over H's nonzero columns, NIS = |L^-1 y|^2, K^T =
     L^-T L^-1 HP, x += K y, and the Joseph form of :func:`_joseph` (from U = L^-1 HP and K). Returns 1 applied, 0
@@ -816,7 +820,7 @@ def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, 
         if not _innovation_unit(P, R, m, HP, S, L):
             return -1
     else:
-        nh = _nonzero_columns(H, m, hc)
+        nh = n_fixed if n_fixed > 0 else _nonzero_columns(H, m, hc)
         if not _innovation(P, H, R, m, hc, nh, HP, S, L):
             return -1
     nis = 0.0
@@ -1279,13 +1283,15 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
             if kind == SENSOR_OPTICAL:   # velocities: the geometric Jacobian, no jets
                 chain_frames(xl[0:6], Rj, pj, Rw, pw, zw)
                 m = 2 * k_os
+                # rigid: H is Hl, written in place (no link map), its structural nonzeros q, qd
+                Ht = Hl if i_delta >= 0 else H_opt
                 for k in range(k_os):
                     frame_velocity(xl[6:12], Rw, pw, zw, Rf_opt[k], pf_opt[k], vl, dvl, J6, V6, g3)
                     h_opt[2 * k] = sign * vl[0]
                     h_opt[2 * k + 1] = vl[2]
                     for c in range(18):
-                        Hl[2 * k, c] = sign * dvl[0, c]
-                        Hl[2 * k + 1, c] = dvl[2, c]
+                        Ht[2 * k, c] = sign * dvl[0, c]
+                        Ht[2 * k + 1, c] = dvl[2, c]
                 Hm = H_opt
                 hm = h_opt
                 zm = z_opt[idx]
@@ -1302,13 +1308,20 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
                 hm = h_imu
                 zm = z_imu[idx]
                 Rm = R_imu
-            link_jacobian(Hl, m, i_delta, el_m0[kr], el_w2[kr], el_zeta, el_c, Hm)   # H = Hl A
+            rigid_optical = kind == SENSOR_OPTICAL and i_delta < 0
+            if not rigid_optical:
+                link_jacobian(Hl, m, i_delta, el_m0[kr], el_w2[kr], el_zeta, el_c, Hm)   # H = Hl A
             if kind == SENSOR_IMU and i_bias >= 0:
                 for r in range(3):
                     hm[r] += x[i_bias + r]
                     Hm[r, i_bias + r] += 1.0
+            n_fixed = 0
+            if rigid_optical:
+                n_fixed = 12
+                for c in range(12):
+                    hc[c] = c
             status = _update(x, P, Hm, hm, zm, Rm, gate[kind], nis1, hc,
-                             ws_HP, ws_S, ws_L, ws_KT, ws_DT, ws_y, ws_u, False, False)
+                             ws_HP, ws_S, ws_L, ws_KT, ws_DT, ws_y, ws_u, False, False, n_fixed)
         if status == -1:
             return BAD_S, e
         if status != 2:
