@@ -199,7 +199,7 @@ def run_ekf(meas: Measurements, kin: RobotKinematics, settings: EKFSettings | No
 
 
 def build_result(pb: Problem, s: EKFSettings, tr: Trace, x_rob: np.ndarray, P_rob: np.ndarray | None,
-            backend: str) -> EKFResult:
+                 backend: str) -> EKFResult:
     """The EKFResult of a back-end's trace and the robot rows' (x, P) (smoothed with RTS).
 
     ``P_rob`` None: the link-side covariance is the trace's ``P_link`` (the fast loop's). The
@@ -249,5 +249,5 @@ def tcp_from_result(res: EKFResult, kin: RobotKinematics, frame: str = "tool") -
 
 # the inputs and the prepared problem live in ekf_problem (shared with the compiled back-end)
 __all__ = ["BACKENDS", "RTS_MEMORY_LIMIT", "EKFResult", "EKFSettings", "FilterDivergence", "Measurements",
-           "Problem", "Trace", "build_result", "link_matrices", "merge_events", "prepare", "process_matrices", "run_ekf",
-           "run_reference", "rts_reference", "tcp_from_result"]
+           "Problem", "Trace", "build_result", "link_matrices", "merge_events", "prepare", "process_matrices",
+           "run_ekf", "run_reference", "rts_reference", "tcp_from_result"]

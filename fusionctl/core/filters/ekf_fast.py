@@ -150,4 +150,5 @@ def kinematics_pass(pb: Problem, kin: RobotKinematics, s: EKFSettings, x_robot: 
                             *sensor_frames(kin, s), chain.gravity)
 
 
-__all__ = ["FilterDivergence", "floor_inputs", "floor_pass", "kinematics_pass", "rts_fast", "run_fast", "sensor_frames"]
+__all__ = ["FilterDivergence", "floor_inputs", "floor_pass", "kinematics_pass", "rts_fast", "run_fast",
+           "sensor_frames"]

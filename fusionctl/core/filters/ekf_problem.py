@@ -204,7 +204,8 @@ def merge_events(meas: Measurements, settings: EKFSettings) -> tuple[np.ndarray,
     DataError naming the sensor when its timestamps decrease.
     """
     none = np.zeros(0, np.int64)
-    streams = [np.asarray(meas.t_robot_ns, np.int64),   # the robot rows define the output even without encoder updates
+    # the robot rows define the output even without encoder updates
+    streams = [np.asarray(meas.t_robot_ns, np.int64),
                np.asarray(meas.t_optical_ns, np.int64) if settings.use_optical else none,
                np.asarray(meas.t_imu_ns, np.int64) if settings.use_imu else none]
     for kind, t in enumerate(streams):
