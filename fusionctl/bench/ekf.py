@@ -1,24 +1,26 @@
 """EKF events per second: the fast (compiled) back-end, its arithmetic floor, the filterpy reference.
 
-All run the paper's model (ekf defaults, encoders + optical + IMU) on the same simulated
-run (triangle at 150 mm/s, simulated and ingested into a temporary folder; synthetic
-data when the simulator is not available) in one process. The floor
-(``ekf_fast.floor_pass``) is the filter's bare matrix algebra on the same events: the
-constant-jerk predict by per-joint 3x3 blocks and an update of each sensor's size with a
-fixed H, as the minimal ``P - U^T U`` and with the Joseph form the back-end keeps; no
-Jacobians, gating, checks or stored trace. The sensor kinematics the filter cannot skip
-(``ekf_fast.kinematics_pass``: each optical and IMU event's measurement function and
-Jacobian) are timed alone too: the Joseph floor plus them is what the loop can reach. The compiled code is warmed up first (numba
+All run the paper's model (ekf defaults, encoders + optical + IMU) on the same simulated run
+(triangle at 150 mm/s, simulated and ingested into a temporary folder; synthetic data when
+the simulator is not available) in one process. The floor (``ekf_fast.floor_pass``) is the
+filter's bare matrix algebra on the same events: the constant-jerk predict by per-joint 3x3
+blocks and an update of each sensor's size with a fixed H, as the minimal ``P - U^T U`` and
+with the Joseph form the back-end keeps; no Jacobians, gating, checks or stored trace; its H
+and output array are built once (``ekf_fast.floor_inputs``), so the floor is the compiled
+pass alone. The sensor kinematics the filter cannot skip (``ekf_fast.kinematics_pass``: each
+optical and IMU event's measurement function and Jacobian) are timed alone too: the Joseph
+floor plus them is what the loop can reach. The compiled code is warmed up first (numba
 compiles or loads its cache); then rounds (3, quick 2), each timing the fast back-end
 (``run_ekf``, and its compiled loop alone on the prepared problem), the floors (best of
-``REPEATS`` each) and the reference once, alternating so that all see the same load of a shared
-machine; the best of each counts, and the per-round ratios show the spread. The elastic
-model (33 states) is timed the same way against its own floor. Figures: events/s, the
-ratios loop/floor and fast/reference, the real-time factor for 500 Hz robot data (data
+``REPEATS`` each) and the reference once, alternating so that all see the same load of a
+shared machine; the best of each counts, and the per-round ratios show the spread. The
+elastic model (33 states) is timed the same way against its own floor. Figures: events/s,
+the ratios loop/floor and fast/reference, the real-time factor for 500 Hz robot data (data
 seconds per CPU second), the largest TCP difference between the back-ends, a profile
-(microseconds per event of each sensor, loop and floors), and issue #17's goals (``goal_*``),
-each printed beside the same-run baseline it is judged against. All times are CPU times of
-the process (see ``_best``).
+(microseconds per event of each sensor, loop and floors), the end to end's parts
+(``prepare``, ``merge``, ``loop``, ``result`` each alone, and what their sum leaves), and
+issue #17's goals (``goal_*``), each printed beside the same-run baseline it is judged
+against. All times are CPU times of the process (see ``_best``).
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ from fusionctl.core.filters import ekf_fast
 from fusionctl.core.filters.ekf import (
     EKFSettings,
     Measurements,
+    build_result,
+    merge_events,
     prepare,
     run_ekf,
     tcp_from_result,
@@ -124,17 +128,24 @@ def run(quick: bool = False) -> dict:
     elastic = dataclasses.replace(settings, elastic=True, compliance=(4e-5,) * 3 + (2e-4,) * 3, imu_bias=True,
                                   jerk_psd=(10.0,) * 6)
     pb, pb_el = prepare(meas, kin, settings), prepare(meas, kin, elastic)
-    states = run_ekf(meas, kin, settings, "fast").x   # where the kinematics floor evaluates the sensors
+    # the floors' fixed H and output array, built once: the floor is the compiled pass alone
+    fl, fl_el = ekf_fast.floor_inputs(pb), ekf_fast.floor_inputs(pb_el)
+    trace = ekf_fast.run_fast(pb, kin, settings, keep_all=False)
+    states = trace.x_robot   # where the kinematics floor evaluates the sensors
     timed = {
         "fast": lambda: run_ekf(meas, kin, settings, "fast"),
         "loop": lambda: ekf_fast.run_fast(pb, kin, settings, keep_all=False),
-        "floor": lambda: ekf_fast.floor_pass(pb, joseph=False),
-        "floor_joseph": lambda: ekf_fast.floor_pass(pb, joseph=True),
+        "floor": lambda: ekf_fast.floor_pass(pb, joseph=False, inputs=fl),
+        "floor_joseph": lambda: ekf_fast.floor_pass(pb, joseph=True, inputs=fl),
         "kinematics": lambda: ekf_fast.kinematics_pass(pb, kin, settings, states),
+        # the end to end's parts outside the loop, each alone (see _parts)
+        "prepare": lambda: prepare(meas, kin, settings),
+        "merge": lambda: merge_events(meas, settings),
+        "result": lambda: build_result(pb, settings, trace, trace.x_robot, None, "fast"),
         "elastic_fast": lambda: run_ekf(meas, kin, elastic, "fast"),
         "elastic_loop": lambda: ekf_fast.run_fast(pb_el, kin, elastic, keep_all=False),
-        "elastic_floor": lambda: ekf_fast.floor_pass(pb_el, joseph=False),
-        "elastic_floor_joseph": lambda: ekf_fast.floor_pass(pb_el, joseph=True),
+        "elastic_floor": lambda: ekf_fast.floor_pass(pb_el, joseph=False, inputs=fl_el),
+        "elastic_floor_joseph": lambda: ekf_fast.floor_pass(pb_el, joseph=True, inputs=fl_el),
     }
     for fn in timed.values():   # compile or load the numba cache
         fn()
@@ -180,11 +191,27 @@ def run(quick: bool = False) -> dict:
         "kinematics_ms": round(best["kinematics"] * 1e3, 3),
         "floor_joseph_plus_kinematics_over_floor": round(needed / best["floor"], 2),
         "loop_time_over_floor_joseph_plus_kinematics": round(best["loop"] / needed, 2),
-        "python_around_loop_ms": round((best["fast"] - best["loop"]) * 1e3, 3)})
+        "python_around_loop_ms": round((best["fast"] - best["loop"]) * 1e3, 3),
+        "end_to_end_parts_ms": _parts(best)})
     out["max_tcp_difference_m"] = diff
     out["profile_us_per_event"] = profile
     out.update(_goals(best, eps, rounds))
     return out
+
+
+def _parts(best: dict) -> dict:
+    """Where the end to end's time goes (ms): its parts, each timed alone in the same rounds.
+
+    ``prepare`` (of it ``merge``, the event merge), the compiled ``loop`` with its glue
+    (``ekf_fast.run_fast``), ``result`` (``build_result``: NIS columns, counts, means);
+    ``unaccounted`` is the end to end minus the three: what the parts cost more in sequence
+    than alone (caches the loop evicts) and the timing noise.
+    """
+    parts = {name: best[name] * 1e3 for name in ("prepare", "merge", "loop", "result")}
+    parts["unaccounted"] = best["fast"] * 1e3 - parts["prepare"] - parts["loop"] - parts["result"]
+    parts["end_to_end"] = best["fast"] * 1e3
+    parts["floor"] = best["floor"] * 1e3
+    return {name: round(v, 3) for name, v in parts.items()}
 
 
 GOAL_FAST_EVENTS_PER_S = 300_000     # issue #17: the fast back-end end to end
@@ -217,6 +244,8 @@ def _goals(best: dict, eps: dict, rounds: list[dict]) -> dict:
                                    f"Joseph floor {eps['floor_joseph']}"),
         "goal_fast_within_floor": (f"end to end {e2e:.2f}x the floor of this run, the loop alone {loop:.2f}x "
                                    f"(goal <= {GOAL_TIME_OVER_FLOOR}): {met(e2e <= GOAL_TIME_OVER_FLOOR)}; "
+                                   f"around the loop {(best['fast'] - best['loop']) * 1e3:.2f} ms "
+                                   f"(end_to_end_parts_ms); "
                                    f"the Joseph update the back-end keeps is {joseph:.2f}x the floor by itself, "
                                    f"the loop {best['loop'] / best['floor_joseph']:.2f}x that; the Joseph floor plus "
                                    f"the sensor kinematics alone (no H assembly, gating, checks) {needed:.2f}x "
@@ -243,9 +272,10 @@ def _profile(meas: Measurements, kin: RobotKinematics, settings: EKFSettings) ->
         pb = prepare(meas, kin, s)
         ekf_fast.run_fast(pb, kin, s, keep_all=False)
         states = ekf_fast.run_fast(pb, kin, s, keep_all=False).x_robot
+        fl = ekf_fast.floor_inputs(pb)
         t[name] = (_best(lambda pb=pb, s=s: ekf_fast.run_fast(pb, kin, s, keep_all=False), 5)[0],
-                   _best(lambda pb=pb: ekf_fast.floor_pass(pb, joseph=False), 5)[0],
-                   _best(lambda pb=pb: ekf_fast.floor_pass(pb, joseph=True), 5)[0],
+                   _best(lambda pb=pb, fl=fl: ekf_fast.floor_pass(pb, joseph=False, inputs=fl), 5)[0],
+                   _best(lambda pb=pb, fl=fl: ekf_fast.floor_pass(pb, joseph=True, inputs=fl), 5)[0],
                    _best(lambda pb=pb, s=s, x=states: ekf_fast.kinematics_pass(pb, kin, s, x), 5)[0])
         counts[name] = pb.ev_t.size
     out = {}

@@ -800,10 +800,14 @@ def _joseph(P, m, L, U, KT, E, always):
 
 
 @_compiled(inline=True)
-def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, unit):
+def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, unit, n_fixed=0):
     """Gate and (when accepted, or ``force``) apply one update with H of m rows (m <= 6).
 
     ``unit``: H is [I 0] (the encoders), the innovation by :func:`_innovation_unit`.
+    ``n_fixed`` > 0: the products run over the columns hc[:n_fixed] given (H's structural
+    nonzeros, a superset of its nonzero columns) instead of those found in H; the same bits,
+    as :func:`_innovation` skips H's zeros in HP and a column of zeros adds only exact
+    zero products to S (tested).
 
     HP = H P, S = HP H^T + R = L L^T over H's nonzero columns, NIS = |L^-1 y|^2, K^T =
     L^-T L^-1 HP, x += K y, and the Joseph form of :func:`_joseph` (from U = L^-1 HP and K). Returns 1 applied, 0
@@ -816,7 +820,7 @@ def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, 
         if not _innovation_unit(P, R, m, HP, S, L):
             return -1
     else:
-        nh = _nonzero_columns(H, m, hc)
+        nh = n_fixed if n_fixed > 0 else _nonzero_columns(H, m, hc)
         if not _innovation(P, H, R, m, hc, nh, HP, S, L):
             return -1
     nis = 0.0
@@ -1279,13 +1283,15 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
             if kind == SENSOR_OPTICAL:   # velocities: the geometric Jacobian, no jets
                 chain_frames(xl[0:6], Rj, pj, Rw, pw, zw)
                 m = 2 * k_os
+                # rigid: H is Hl, written in place (no link map), its structural nonzeros q, qd
+                Ht = Hl if i_delta >= 0 else H_opt
                 for k in range(k_os):
                     frame_velocity(xl[6:12], Rw, pw, zw, Rf_opt[k], pf_opt[k], vl, dvl, J6, V6, g3)
                     h_opt[2 * k] = sign * vl[0]
                     h_opt[2 * k + 1] = vl[2]
                     for c in range(18):
-                        Hl[2 * k, c] = sign * dvl[0, c]
-                        Hl[2 * k + 1, c] = dvl[2, c]
+                        Ht[2 * k, c] = sign * dvl[0, c]
+                        Ht[2 * k + 1, c] = dvl[2, c]
                 Hm = H_opt
                 hm = h_opt
                 zm = z_opt[idx]
@@ -1302,13 +1308,20 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
                 hm = h_imu
                 zm = z_imu[idx]
                 Rm = R_imu
-            link_jacobian(Hl, m, i_delta, el_m0[kr], el_w2[kr], el_zeta, el_c, Hm)   # H = Hl A
+            rigid_optical = kind == SENSOR_OPTICAL and i_delta < 0
+            if not rigid_optical:
+                link_jacobian(Hl, m, i_delta, el_m0[kr], el_w2[kr], el_zeta, el_c, Hm)   # H = Hl A
             if kind == SENSOR_IMU and i_bias >= 0:
                 for r in range(3):
                     hm[r] += x[i_bias + r]
                     Hm[r, i_bias + r] += 1.0
+            n_fixed = 0
+            if rigid_optical:
+                n_fixed = 12
+                for c in range(12):
+                    hc[c] = c
             status = _update(x, P, Hm, hm, zm, Rm, gate[kind], nis1, hc,
-                             ws_HP, ws_S, ws_L, ws_KT, ws_DT, ws_y, ws_u, False, False)
+                             ws_HP, ws_S, ws_L, ws_KT, ws_DT, ws_y, ws_u, False, False, n_fixed)
         if status == -1:
             return BAD_S, e
         if status != 2:
@@ -1321,22 +1334,30 @@ def _filter(ev_t, ev_kind, ev_idx, ev_robot, z_enc, z_opt, z_imu, R_enc, R_opt, 
                         return LOST, e
                 else:
                     rejected = max(0, rejected - 1)
+        # the checks as and-reductions without early exits (they vectorise); v - v == 0
+        # exactly when v is finite
+        finite = True
         for i in range(n):
-            if not np.isfinite(x[i]):
-                return NOT_FINITE, e
+            finite &= x[i] - x[i] == 0.0
+        if not finite:
+            return NOT_FINITE, e
         if kind == SENSOR_ENCODER:
             # variances every time, the full Cholesky every PD_EVERY encoder rows (and the last)
+            positive = True
             for i in range(n):
-                if not (P[i, i] > 0.0) or not np.isfinite(P[i, i]):
-                    return BAD_P, e
+                positive &= (P[i, i] > 0.0) & (P[i, i] - P[i, i] == 0.0)
+            if not positive:
+                return BAD_P, e
             if idx % PD_EVERY == 0 or idx == x_robot.shape[0] - 1:
                 for i in range(n):
                     for j in range(n):
-                        if not np.isfinite(P[i, j]):
-                            return NOT_FINITE, e
+                        finite &= P[i, j] - P[i, j] == 0.0
+                if not finite:
+                    return NOT_FINITE, e
                 if not _is_pd(P, work):
                     return BAD_P, e
-            x_robot[idx] = x
+            for i in range(n):
+                x_robot[idx, i] = x[i]
             if i_delta < 0:
                 for a in range(6):
                     for c in range(6):
@@ -1389,6 +1410,121 @@ def _rts(ev_t, ev_kind, ev_idx, ev_robot, process, jerk_psd, dyn_a0, dyn_aq, dyn
                 Ps[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
 
 
+
+
+# --- the event merge and the per-sensor NIS summary (both back-ends) --------------------------
+
+@_compiled(inline=True)
+def _first_decrease(t):
+    """Index of the first sample earlier than its predecessor, -1 when t is non-decreasing."""
+    for k in range(1, t.shape[0]):
+        if t[k] < t[k - 1]:
+            return k
+    return -1
+
+
+@_compiled
+def merge_streams(t_robot, t_optical, t_imu):
+    """Merge the sensors' sample times (int64 ns, each non-decreasing) into one event stream.
+
+    Returns (ev_t, ev_kind, ev_idx, ev_robot, dropped, bad): the events ordered by time, then
+    IMU, optical, encoder at equal times (so the robot row has seen every sample up to it),
+    then sample index (the order of ``np.lexsort((idx, tie, t))``); ev_idx the index into that
+    sensor's samples, ev_robot the last robot sample at or before the event
+    (``searchsorted(t_robot, t, "right") - 1``); optical and IMU samples outside
+    [t_robot[0], t_robot[-1]] are left out and counted in ``dropped``. ``bad`` (3,): per sensor
+    (encoder, optical, IMU) the first sample whose time decreases, -1 if none; when any is
+    set, nothing is merged (empty arrays). t_robot must not be empty. One linear pass.
+    """
+    bad = np.full(3, -1, np.int64)
+    bad[SENSOR_ENCODER] = _first_decrease(t_robot)
+    bad[SENSOR_OPTICAL] = _first_decrease(t_optical)
+    bad[SENSOR_IMU] = _first_decrease(t_imu)
+    N = t_robot.shape[0]
+    if bad[0] >= 0 or bad[1] >= 0 or bad[2] >= 0:
+        N = 0
+    o0, o1, i0, i1 = 0, 0, 0, 0
+    if N > 0:
+        lo, hi = t_robot[0], t_robot[N - 1]
+        o0 = np.searchsorted(t_optical, lo, side="left")
+        o1 = max(o0, np.searchsorted(t_optical, hi, side="right"))
+        i0 = np.searchsorted(t_imu, lo, side="left")
+        i1 = max(i0, np.searchsorted(t_imu, hi, side="right"))
+    dropped = (t_optical.shape[0] - (o1 - o0) + t_imu.shape[0] - (i1 - i0)) if N > 0 else 0
+    E = N + (o1 - o0) + (i1 - i0)
+    ev_t = np.empty(E, np.int64)
+    ev_kind = np.empty(E, np.int64)
+    ev_idx = np.empty(E, np.int64)
+    ev_robot = np.empty(E, np.int64)
+    r, o, i, last = 0, o0, i0, 0
+    for e in range(E):
+        # the earliest next sample; at equal times IMU, then optical, then encoder
+        kind = -1
+        t = np.int64(0)
+        if i < i1:
+            kind = SENSOR_IMU
+            t = t_imu[i]
+        if o < o1 and (kind < 0 or t_optical[o] < t):
+            kind = SENSOR_OPTICAL
+            t = t_optical[o]
+        if r < N and (kind < 0 or t_robot[r] < t):
+            kind = SENSOR_ENCODER
+            t = t_robot[r]
+        if kind == SENSOR_IMU:
+            ev_idx[e] = i
+            i += 1
+        elif kind == SENSOR_OPTICAL:
+            ev_idx[e] = o
+            o += 1
+        else:
+            ev_idx[e] = r
+            r += 1
+        ev_t[e] = t
+        ev_kind[e] = kind
+        while last + 1 < N and t_robot[last + 1] <= t:
+            last += 1
+        ev_robot[e] = last
+    return ev_t, ev_kind, ev_idx, ev_robot, dropped, bad
+
+
+@_compiled
+def nis_summary(ev_t, ev_kind, t_robot, nis, accepted, gate_encoder):
+    """The per-sensor NIS columns and counts of a run, from each event's NIS (NaN: no update tried).
+
+    Returns (columns, by_sensor, counts). columns (3, N): per sensor the NIS at the robot row
+    closing each event's interval (the first robot row at or after it, the last row at most;
+    a later event of the same row overwrites), NaN where that sensor had none. by_sensor
+    (3, E): each sensor's NIS in event order, NaN as 0 (numpy's nanmean sums that array;
+    counts[k, 0] of row k are used). counts (3, 5) int64 per sensor: events, NIS not NaN,
+    NIS finite (updates tried), tried and accepted, encoder NIS beyond the gate (row 0, when
+    gate_encoder >= 0).
+    """
+    N = t_robot.shape[0]
+    E = ev_t.shape[0]
+    columns = np.full((3, N), np.nan)
+    by_sensor = np.zeros((3, E))
+    counts = np.zeros((3, 5), np.int64)
+    row = 0
+    for e in range(E):
+        while row < N and t_robot[row] < ev_t[e]:
+            row += 1
+        kind = ev_kind[e]
+        v = nis[e]
+        k = counts[kind, 0]
+        counts[kind, 0] = k + 1
+        if np.isnan(v):
+            continue
+        by_sensor[kind, k] = v
+        counts[kind, 1] += 1
+        if not np.isfinite(v):
+            continue
+        columns[kind, min(row, N - 1)] = v
+        counts[kind, 2] += 1
+        if accepted[e]:
+            counts[kind, 3] += 1
+        if kind == SENSOR_ENCODER and gate_encoder >= 0.0 and v > gate_encoder:
+            counts[kind, 4] += 1
+    return columns, by_sensor, counts
 
 
 # --- the arithmetic floor (benchmark) ---------------------------------------------------------
