@@ -256,7 +256,7 @@ def _check_values(written: Path, path: Path) -> None:
     schema = lf.collect_schema()
     # the controller's general-purpose registers hold whatever a robot program put there
     cols = [c for c, t in schema.items() if t == pl.Float64 and "register" not in c]
-    if not cols:
+    if not cols or _within_bounds_by_statistics(written, cols):
         return
 
     def bad(c: str) -> pl.Expr:
@@ -277,6 +277,24 @@ def _check_values(written: Path, path: Path) -> None:
         raise DataError(f"infinite value ({value})", file=path, line=row + 2, column=col)
     raise DataError(f"value {value:.6g} is beyond +/-{bound_of(col):g}, more than a UR controller reports",
                     file=path, line=row + 2, column=col)
+
+
+def _within_bounds_by_statistics(written: Path, cols: list[str]) -> bool:
+    """Whether the min/max statistics of every row group show every value of ``cols`` within
+    its bound (no infinity, nothing too large) without reading the columns. False when a
+    statistic is missing or NaN, or one is out of bounds: then the columns must be scanned."""
+    meta = pq.ParquetFile(written).metadata
+    for rg in range(meta.num_row_groups):
+        group = meta.row_group(rg)
+        stats = {group.column(j).path_in_schema: group.column(j).statistics for j in range(group.num_columns)}
+        for c in cols:
+            st = stats.get(c)
+            if st is None or not st.has_min_max:
+                return False
+            bound = bound_of(c)
+            if not (-bound <= st.min and st.max <= bound):    # NaN compares False: scan
+                return False
+    return True
 
 
 def _rate_report(dt_ns: np.ndarray, gap_factor: float) -> dict[str, Any]:

@@ -167,3 +167,26 @@ def test_not_an_rtde_file(tmp_path):
     with pytest.raises(DataError) as exc:
         rtde.read(f)
     assert exc.value.line == 1 and "expected 'timestamp'" in exc.value.message
+
+
+def _with_qd(path, qd2):
+    """Ten rows of a recipe with actual_qd_0..5 beside actual_q; ``qd2`` the cells of actual_qd_2."""
+    names = ["timestamp", *Q, *(f"actual_qd_{i}" for i in range(6))]
+    rows = [" ".join([repr(10 + 0.002 * k), *["0.5"] * 6, "0.1", "0.1", qd2[k], "0.1", "0.1", "0.1"])
+            for k in range(len(qd2))]
+    path.write_bytes((" ".join(names) + "\r\r\n" + "\r\r\n".join(rows) + "\r\r\n").encode())
+    return path
+
+
+def test_nan_in_an_optional_column_is_kept_and_a_large_value_beside_it_refused(tmp_path):
+    # a NaN can leave a row group's min/max statistics useless: the bounds check must still see
+    # the value beyond actual_qd's bound (100 rad/s) two rows after it
+    cells = ["0.1"] * 10
+    cells[3] = "nan"
+    _, df, _ = _ingest(_with_qd(tmp_path / "ok.csv", cells), tmp_path)
+    assert df["actual_qd_2"].is_nan().to_list() == [k == 3 for k in range(10)]
+    cells[5] = "250.0"
+    with pytest.raises(DataError) as exc:
+        _ingest(_with_qd(tmp_path / "bad.csv", cells), tmp_path, name="bad.parquet")
+    assert exc.value.line == 7 and exc.value.column == "actual_qd_2" and "beyond +/-100" in exc.value.message
+    assert not (tmp_path / "bad.parquet").exists()
