@@ -36,7 +36,9 @@ class KnotSpline:
 
     def __init__(self, x: np.ndarray, y: np.ndarray):
         self.x = np.ascontiguousarray(x, dtype=float)
-        self.y = np.asarray(y, dtype=float)   # a view is fine: rows are gathered
+        # C-contiguous (a copy only of a column slice such as regressor_basis's): np.take of rows
+        # of a strided view copies the whole array first (one-hour log: 30 ms a gather, not 0.1)
+        self.y = np.ascontiguousarray(y, dtype=float)
         m, q = self.y.shape
         self.s = np.zeros((m, q))
         self.last = np.empty((2, q))   # the last interval's cubic and quadratic coefficients
@@ -130,7 +132,7 @@ class ClockProblem:
 
     ``basis`` and ``cols`` are ``regressor_basis``'s: the prediction of each channel and
     further regressors (e.g. speed-dependent gain terms) that enter the nuisance fit linearly
-    beside it. The problem keeps ``basis`` (no copy).
+    beside it. The problem keeps ``basis`` (a copy only when it is a strided view).
     """
 
     MEMO = 8
