@@ -13,12 +13,17 @@ Figures (measured in this run, on files generated in a temporary folder):
   rtde_file_mb, rtde_rows         the official-client CSV (118-column recipe, 500 Hz) read
   bare_polars_mb_s                polars.read_csv of that file (best of 3), the baseline
   ingest_rtde_mb_s                fusionctl's RTDE ingest of it: parse, validate, convert, hash,
-                                  write Parquet (best of 3); ratio = ingest / bare (target >= 0.5)
+                                  write Parquet (best of 3); ratio = ingest / bare (goal >= 0.8,
+                                  issue #17)
   one_hour_*                      (not with --quick) a one-hour recording: 500 Hz RTDE with the
                                   full recipe, 100 Hz IMU, 490 Hz optical and tracker; `ingest_run`
-                                  in a child process: wall time and peak RSS (target < 2048 MB),
-                                  beside the peak RSS of a child that only polars.read_csv's the
-                                  RTDE file (what loading it whole costs)
+                                  in a child process: wall and CPU time and peak RSS (goal < 1500
+                                  MB), beside a child that only polars.read_csv's the RTDE file (the
+                                  baseline; its peak RSS is what loading it whole costs); the ratio
+                                  ingest / bare read of wall times (goal <= 10, issue #17). With
+                                  FUSIONCTL_BENCH_ONE_HOUR_DIR set, the recording is generated in
+                                  that folder once and reused by later runs (reported as reused;
+                                  the same seed, so the same bytes), else in the temporary folder
 """
 
 from __future__ import annotations
@@ -39,6 +44,9 @@ from fusionctl.io import rtde
 RTDE_RATE_HZ, IMU_RATE_HZ, DAQ_RATE_HZ, TRACKER_RATE_HZ = 500.0, 100.0, 490.0, 490.0
 CLOCK_OFFSETS_S = {"imu": 1.234, "optical": -0.456, "tracker": 0.789}   # t_ref = t_dev + offset
 T0_S = 1000.0
+GOAL_THROUGHPUT_RATIO = 0.8      # issue #17: RTDE ingest at least 0.8x a bare polars.read_csv
+GOAL_ONE_HOUR_RATIO = 10.0       # issue #17: the one-hour ingest within 10x the bare read of its RTDE file
+GOAL_ONE_HOUR_RSS_MB = 1500      # issue #17: and under 1.5 GB peak RSS
 _INT_FIELDS = ("robot_mode", "safety_mode", "runtime_state", "actual_digital_input_bits",
                "actual_digital_output_bits") + tuple(f"joint_mode_{i}" for i in range(6))
 # the 118-column recipe of UR's record_configuration.xml, as in tests/fixtures/real/rtde
@@ -207,11 +215,17 @@ def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
     mb = path.stat().st_size / 1e6
     return {"rtde_file_mb": round(mb, 1), "rtde_rows": pl.scan_parquet(out).select(pl.len()).collect().item(),
             "bare_polars_mb_s": round(mb / bare_s, 1), "ingest_rtde_mb_s": round(mb / ours_s, 1),
-            "ratio": round(bare_s / ours_s, 3), "target_ratio": 0.5}
+            "ratio": round(bare_s / ours_s, 3), "target_ratio": GOAL_THROUGHPUT_RATIO}
 
 
 def _child(code: str) -> tuple[float, float, str]:
     """Run ``code`` in a fresh interpreter: (wall s, peak RSS MB, stdout)."""
+    wall, rss, _, out = _child_usage(code)
+    return wall, rss, out
+
+
+def _child_usage(code: str) -> tuple[float, float, float, str]:
+    """Run ``code`` in a fresh interpreter: (wall s, peak RSS MB, CPU s (user + system), stdout)."""
     t0 = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     out, err = proc.stdout.read(), proc.stderr.read()
@@ -219,24 +233,40 @@ def _child(code: str) -> tuple[float, float, str]:
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode:
         raise RuntimeError(f"benchmark child failed: {err.decode()[-2000:]}")
-    return time.perf_counter() - t0, usage.ru_maxrss / 1024.0, out.decode()
+    return (time.perf_counter() - t0, usage.ru_maxrss / 1024.0, usage.ru_utime + usage.ru_stime,
+            out.decode())
+
+
+REUSE_ENV = "FUSIONCTL_BENCH_ONE_HOUR_DIR"
 
 
 def one_hour(tmp: Path) -> dict:
+    """``ingest_run`` of a one-hour recording in a child process against a bare polars.read_csv
+    of its RTDE file in another (the one-hour figures of the module docstring)."""
+    reuse = os.environ.get(REUSE_ENV)
+    run = Path(reuse) if reuse else tmp / "one_hour"
+    reused = (run / "run.toml").is_file()
     t0 = time.perf_counter()
-    run = write_recording(tmp / "one_hour", 3600.0)
-    gen_s = time.perf_counter() - t0
+    if not reused:
+        write_recording(run, 3600.0)
+    gen_s = None if reused else round(time.perf_counter() - t0, 1)
     rtde_file = run / "raw" / "rtde.csv"
-    wall, rss, out = _child(
+    wall, rss, cpu, out = _child_usage(
         "import json; from fusionctl.stages.ingest import ingest_run\n"
         f"r = ingest_run({str(run)!r})\n"
         "print(json.dumps({k: {'offset_s': v.get('offset_s')} for k, v in r.timing['streams'].items()}))")
-    base_wall, base_rss, _ = _child(f"import polars as pl; pl.read_csv({str(rtde_file)!r}, separator=' ')")
+    base_wall, base_rss, base_cpu, _ = _child_usage(
+        f"import polars as pl; pl.read_csv({str(rtde_file)!r}, separator=' ')")
     offsets = json.loads(out.strip().splitlines()[-1])
-    return {"one_hour_rtde_gb": round(rtde_file.stat().st_size / 1e9, 2), "one_hour_generate_s": round(gen_s, 1),
-            "one_hour_ingest_s": round(wall, 1), "one_hour_peak_rss_mb": round(rss),
-            "one_hour_bare_read_peak_rss_mb": round(base_rss), "one_hour_bare_read_s": round(base_wall, 1),
-            "one_hour_target_rss_mb": 2048,
+    return {"one_hour_rtde_gb": round(rtde_file.stat().st_size / 1e9, 2), "one_hour_generate_s": gen_s,
+            "one_hour_recording_reused": reused,
+            "one_hour_ingest_s": round(wall, 1), "one_hour_ingest_cpu_s": round(cpu, 1),
+            "one_hour_peak_rss_mb": round(rss),
+            "one_hour_bare_read_s": round(base_wall, 1), "one_hour_bare_read_cpu_s": round(base_cpu, 1),
+            "one_hour_bare_read_peak_rss_mb": round(base_rss),
+            "one_hour_ingest_vs_bare_read": round(wall / base_wall, 1),
+            "one_hour_ingest_vs_bare_read_cpu": round(cpu / base_cpu, 1),
+            "one_hour_goal_vs_bare_read": GOAL_ONE_HOUR_RATIO, "one_hour_target_rss_mb": GOAL_ONE_HOUR_RSS_MB,
             "one_hour_offset_error_ms": {k: (None if offsets[k]["offset_s"] is None else
                                              round(1e3 * (offsets[k]["offset_s"] - CLOCK_OFFSETS_S[k]), 3))
                                          for k in CLOCK_OFFSETS_S if k in offsets}}
