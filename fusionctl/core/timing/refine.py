@@ -78,7 +78,7 @@ class KnotSpline:
         out = np.empty((len(xe), y.shape[1]))
         for a in range(0, len(xe), self.BLOCK):
             xb = xe[a:a + self.BLOCK]
-            i = np.searchsorted(x, xb, side="right") - 1
+            i = _interval_index(x, xb)
             np.clip(i, 0, m - 2, out=i)
             if self.coefficients is None:
                 c0, c1 = self._coefficients(i)
@@ -98,6 +98,20 @@ class KnotSpline:
             c0 *= z3
             r += c0
         return out
+
+
+def _interval_index(x: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """``np.searchsorted(x, xb, side="right") - 1`` for sorted knots ``x``, searched only among
+    the knots between min(xb) and max(xb) (the same indices; a block of points spans a few
+    thousand of a one-hour log's 1.8 M knots, which then stay in cache)."""
+    lo_v, hi_v = xb.min(initial=np.inf), xb.max(initial=-np.inf)
+    if not (lo_v <= hi_v):          # empty, or a NaN: the plain search
+        return np.searchsorted(x, xb, side="right") - 1
+    lo = int(np.searchsorted(x, lo_v, side="right"))
+    hi = int(np.searchsorted(x, hi_v, side="right"))
+    i = np.searchsorted(x[lo:hi], xb, side="right")
+    i += lo - 1
+    return i
 
 
 def regressor_basis(t_ref: np.ndarray, s_ref: np.ndarray, valid_ref: np.ndarray,
