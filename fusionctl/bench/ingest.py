@@ -15,6 +15,10 @@ Figures (measured in this run, on files generated in a temporary folder):
   ingest_rtde_mb_s                fusionctl's RTDE ingest of it: parse, validate, convert, hash,
                                   write Parquet (best of 3); ratio = ingest / bare (goal >= 0.8,
                                   issue #17)
+  rtde_cpu_s                      where that ingest's CPU goes (process_time, medians of 3): the bare
+                                  read; the ingest's parse and typing streamed to Parquet unchecked,
+                                  uncompressed and with its zstd (the floor of the Parquet write);
+                                  the SHA-256 (a thread beside the parse); the whole ingest
   one_hour_*                      (not with --quick) a one-hour recording: 500 Hz RTDE with the
                                   full recipe, 100 Hz IMU, 490 Hz optical and tracker; `ingest_run`
                                   in a child process: wall and CPU time and peak RSS (goal < 1500
@@ -23,7 +27,9 @@ Figures (measured in this run, on files generated in a temporary folder):
                                   ingest / bare read of wall times (goal <= 10, issue #17). With
                                   FUSIONCTL_BENCH_ONE_HOUR_DIR set, the recording is generated in
                                   that folder once and reused by later runs (reported as reused;
-                                  the same seed, so the same bytes), else in the temporary folder
+                                  the same seed, so the same bytes), else in the temporary folder;
+                                  one_hour_steps_wall_cpu_s: wall and CPU s of each step that
+                                  ingest_run announces (where the time goes)
 """
 
 from __future__ import annotations
@@ -208,14 +214,34 @@ def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
             st = rtde.read(path)
             st.write(out, lambda: {"ingest": st.report, "source_sha256": {path.name: sha.result()}})
 
+    def sink(compression: str) -> None:    # the ingest's parse and typing, streamed to Parquet, unchecked
+        from fusionctl.io.parquet import ROW_GROUP_ROWS, ZSTD_LEVEL
+
+        level = {"compression_level": ZSTD_LEVEL} if compression == "zstd" else {}
+        rtde._typed(path, rtde.read_header(path)).sink_parquet(out.with_suffix(".part.parquet"), statistics=True,
+                                                              compression=compression, row_group_size=ROW_GROUP_ROWS,
+                                                              **level)
+
+    import statistics
+
+    steps = {"bare_read": bare, "parse_sink_uncompressed": lambda: sink("uncompressed"),
+             "parse_sink_zstd": lambda: sink("zstd"), "sha256": lambda: sha256_of(path), "ingest": ours}
+    cpu: dict[str, list[float]] = {k: [] for k in steps}
     bare_s = ours_s = float("inf")
     for _ in range(repeat):
         bare_s = min(bare_s, _best(bare, 1))
         ours_s = min(ours_s, _best(ours, 1))
+        for k, fn in steps.items():
+            c0 = time.process_time()
+            fn()
+            cpu[k].append(time.process_time() - c0)
+    out.with_suffix(".part.parquet").unlink(missing_ok=True)
     mb = path.stat().st_size / 1e6
     return {"rtde_file_mb": round(mb, 1), "rtde_rows": pl.scan_parquet(out).select(pl.len()).collect().item(),
             "bare_polars_mb_s": round(mb / bare_s, 1), "ingest_rtde_mb_s": round(mb / ours_s, 1),
-            "ratio": round(bare_s / ours_s, 3), "target_ratio": GOAL_THROUGHPUT_RATIO}
+            "ratio": round(bare_s / ours_s, 3), "target_ratio": GOAL_THROUGHPUT_RATIO,
+            # where the ingest's CPU goes (medians): parse + Parquet encoding is the floor above the bare read
+            "rtde_cpu_s": {k: round(statistics.median(v), 3) for k, v in cpu.items()}}
 
 
 def _child(code: str) -> tuple[float, float, str]:
@@ -252,12 +278,21 @@ def one_hour(tmp: Path) -> dict:
     gen_s = None if reused else round(time.perf_counter() - t0, 1)
     rtde_file = run / "raw" / "rtde.csv"
     wall, rss, cpu, out = _child_usage(
-        "import json; from fusionctl.stages.ingest import ingest_run\n"
-        f"r = ingest_run({str(run)!r})\n"
-        "print(json.dumps({k: {'offset_s': v.get('offset_s')} for k, v in r.timing['streams'].items()}))")
+        "import json, time; from fusionctl.stages.ingest import ingest_run\n"
+        "steps, last = [], [None, time.perf_counter(), time.process_time()]\n"
+        "def note(ev):\n"
+        "    if ev.kind == 'note':\n"
+        "        if last[0] is not None:\n"
+        "            steps.append([last[0], time.perf_counter() - last[1], time.process_time() - last[2]])\n"
+        "        last[:] = [ev.message, time.perf_counter(), time.process_time()]\n"
+        f"r = ingest_run({str(run)!r}, progress=note)\n"
+        "steps.append([last[0], time.perf_counter() - last[1], time.process_time() - last[2]])\n"
+        "print(json.dumps({'steps': steps, 'offsets': {k: {'offset_s': v.get('offset_s')} "
+        "for k, v in r.timing['streams'].items()}}))")
     base_wall, base_rss, base_cpu, _ = _child_usage(
         f"import polars as pl; pl.read_csv({str(rtde_file)!r}, separator=' ')")
-    offsets = json.loads(out.strip().splitlines()[-1])
+    child = json.loads(out.strip().splitlines()[-1])
+    offsets = child["offsets"]
     return {"one_hour_rtde_gb": round(rtde_file.stat().st_size / 1e9, 2), "one_hour_generate_s": gen_s,
             "one_hour_recording_reused": reused,
             "one_hour_ingest_s": round(wall, 1), "one_hour_ingest_cpu_s": round(cpu, 1),
@@ -267,6 +302,8 @@ def one_hour(tmp: Path) -> dict:
             "one_hour_ingest_vs_bare_read": round(wall / base_wall, 1),
             "one_hour_ingest_vs_bare_read_cpu": round(cpu / base_cpu, 1),
             "one_hour_goal_vs_bare_read": GOAL_ONE_HOUR_RATIO, "one_hour_target_rss_mb": GOAL_ONE_HOUR_RSS_MB,
+            # wall and CPU s of each step ingest_run announces (the last one: the clock fit and aligned/)
+            "one_hour_steps_wall_cpu_s": {m: [round(w, 1), round(c, 1)] for m, w, c in child["steps"]},
             "one_hour_offset_error_ms": {k: (None if offsets[k]["offset_s"] is None else
                                              round(1e3 * (offsets[k]["offset_s"] - CLOCK_OFFSETS_S[k]), 3))
                                          for k in CLOCK_OFFSETS_S if k in offsets}}
