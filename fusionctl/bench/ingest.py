@@ -23,7 +23,7 @@ Figures (measured in this run, on files generated in a temporary folder):
                                   full recipe, 100 Hz IMU, 490 Hz optical and tracker; `ingest_run`
                                   in a child process: wall and CPU time and peak RSS (goal < 1500
                                   MB), beside a child that only polars.read_csv's the RTDE file (the
-                                  baseline; its peak RSS is what loading it whole costs); the ratio
+                                  baseline, best of 2; its peak RSS is what loading it whole costs); the ratio
                                   ingest / bare read of wall times (goal <= 10, issue #17). With
                                   FUSIONCTL_BENCH_ONE_HOUR_DIR set, the recording is generated in
                                   that folder once and reused by later runs (reported as reused;
@@ -289,8 +289,9 @@ def one_hour(tmp: Path) -> dict:
         "steps.append([last[0], time.perf_counter() - last[1], time.process_time() - last[2]])\n"
         "print(json.dumps({'steps': steps, 'offsets': {k: {'offset_s': v.get('offset_s')} "
         "for k, v in r.timing['streams'].items()}}))")
-    base_wall, base_rss, base_cpu, _ = _child_usage(
-        f"import polars as pl; pl.read_csv({str(rtde_file)!r}, separator=' ')")
+    # the baseline, best of two (one read of 3 GB on a shared machine can take twice its time)
+    bare = [_child_usage(f"import polars as pl; pl.read_csv({str(rtde_file)!r}, separator=' ')") for _ in range(2)]
+    base_wall, base_rss, base_cpu = min(b[0] for b in bare), max(b[1] for b in bare), min(b[2] for b in bare)
     child = json.loads(out.strip().splitlines()[-1])
     offsets = child["offsets"]
     return {"one_hour_rtde_gb": round(rtde_file.stat().st_size / 1e9, 2), "one_hour_generate_s": gen_s,
