@@ -11,7 +11,7 @@ of it succeeded: a failure leaves the run directory as it was.
 Memory stays bounded for long recordings: the robot log is streamed from CSV to Parquet, the
 clock estimation sees only the robot columns it uses, the views are resampled a few robot
 columns at a time, and freed heap memory is returned to the OS between these steps (one
-hour at 500 Hz: 1.7 GB peak, docs/timing.md "Memory").
+hour at 500 Hz: 2.1-2.2 GB peak, docs/timing.md "Memory").
 """
 
 from __future__ import annotations
