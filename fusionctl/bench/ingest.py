@@ -23,8 +23,9 @@ Figures (measured in this run, on files generated in a temporary folder):
                                   full recipe, 100 Hz IMU, 490 Hz optical and tracker; `ingest_run`
                                   in a child process: wall and CPU time and peak RSS (goal < 1500
                                   MB), beside a child that only polars.read_csv's the RTDE file (the
-                                  baseline, best of 2; its peak RSS is what loading it whole costs); the ratio
-                                  ingest / bare read of wall times (goal <= 10, issue #17). With
+                                  baseline, best of 2; its peak RSS is what loading it whole
+                                  costs); the ratio ingest / bare read of wall times (goal <= 10,
+                                  issue #17) and of CPU times. With
                                   FUSIONCTL_BENCH_ONE_HOUR_DIR set, the recording is generated in
                                   that folder once and reused by later runs (reported as reused;
                                   the same seed, so the same bytes), else in the temporary folder;
