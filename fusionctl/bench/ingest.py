@@ -13,12 +13,24 @@ Figures (measured in this run, on files generated in a temporary folder):
   rtde_file_mb, rtde_rows         the official-client CSV (118-column recipe, 500 Hz) read
   bare_polars_mb_s                polars.read_csv of that file (best of 3), the baseline
   ingest_rtde_mb_s                fusionctl's RTDE ingest of it: parse, validate, convert, hash,
-                                  write Parquet (best of 3); ratio = ingest / bare (target >= 0.5)
+                                  write Parquet (best of 3); ratio = ingest / bare (goal >= 0.8,
+                                  issue #17)
+  rtde_cpu_s                      where that ingest's CPU goes (process_time, medians of 3): the bare
+                                  read; the ingest's parse and typing streamed to Parquet unchecked,
+                                  uncompressed and with its zstd (the floor of the Parquet write);
+                                  the SHA-256 (a thread beside the parse); the whole ingest
   one_hour_*                      (not with --quick) a one-hour recording: 500 Hz RTDE with the
                                   full recipe, 100 Hz IMU, 490 Hz optical and tracker; `ingest_run`
-                                  in a child process: wall time and peak RSS (target < 2048 MB),
-                                  beside the peak RSS of a child that only polars.read_csv's the
-                                  RTDE file (what loading it whole costs)
+                                  in a child process: wall and CPU time and peak RSS (goal < 1500
+                                  MB), beside a child that only polars.read_csv's the RTDE file (the
+                                  baseline, best of 2; its peak RSS is what loading it whole
+                                  costs); the ratio ingest / bare read of wall times (goal <= 10,
+                                  issue #17) and of CPU times. With
+                                  FUSIONCTL_BENCH_ONE_HOUR_DIR set, the recording is generated in
+                                  that folder once and reused by later runs (reported as reused;
+                                  the same seed, so the same bytes), else in the temporary folder;
+                                  one_hour_steps_wall_cpu_s: wall and CPU s of each step that
+                                  ingest_run announces (where the time goes)
 """
 
 from __future__ import annotations
@@ -39,6 +51,9 @@ from fusionctl.io import rtde
 RTDE_RATE_HZ, IMU_RATE_HZ, DAQ_RATE_HZ, TRACKER_RATE_HZ = 500.0, 100.0, 490.0, 490.0
 CLOCK_OFFSETS_S = {"imu": 1.234, "optical": -0.456, "tracker": 0.789}   # t_ref = t_dev + offset
 T0_S = 1000.0
+GOAL_THROUGHPUT_RATIO = 0.8      # issue #17: RTDE ingest at least 0.8x a bare polars.read_csv
+GOAL_ONE_HOUR_RATIO = 10.0       # issue #17: the one-hour ingest within 10x the bare read of its RTDE file
+GOAL_ONE_HOUR_RSS_MB = 1500      # issue #17: and under 1.5 GB peak RSS
 _INT_FIELDS = ("robot_mode", "safety_mode", "runtime_state", "actual_digital_input_bits",
                "actual_digital_output_bits") + tuple(f"joint_mode_{i}" for i in range(6))
 # the 118-column recipe of UR's record_configuration.xml, as in tests/fixtures/real/rtde
@@ -200,18 +215,44 @@ def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
             st = rtde.read(path)
             st.write(out, lambda: {"ingest": st.report, "source_sha256": {path.name: sha.result()}})
 
+    def sink(compression: str) -> None:    # the ingest's parse and typing, streamed to Parquet, unchecked
+        from fusionctl.io.parquet import ROW_GROUP_ROWS, ZSTD_LEVEL
+
+        level = {"compression_level": ZSTD_LEVEL} if compression == "zstd" else {}
+        rtde._typed(path, rtde.read_header(path)).sink_parquet(out.with_suffix(".part.parquet"), statistics=True,
+                                                              compression=compression, row_group_size=ROW_GROUP_ROWS,
+                                                              **level)
+
+    import statistics
+
+    steps = {"bare_read": bare, "parse_sink_uncompressed": lambda: sink("uncompressed"),
+             "parse_sink_zstd": lambda: sink("zstd"), "sha256": lambda: sha256_of(path), "ingest": ours}
+    cpu: dict[str, list[float]] = {k: [] for k in steps}
     bare_s = ours_s = float("inf")
     for _ in range(repeat):
         bare_s = min(bare_s, _best(bare, 1))
         ours_s = min(ours_s, _best(ours, 1))
+        for k, fn in steps.items():
+            c0 = time.process_time()
+            fn()
+            cpu[k].append(time.process_time() - c0)
+    out.with_suffix(".part.parquet").unlink(missing_ok=True)
     mb = path.stat().st_size / 1e6
     return {"rtde_file_mb": round(mb, 1), "rtde_rows": pl.scan_parquet(out).select(pl.len()).collect().item(),
             "bare_polars_mb_s": round(mb / bare_s, 1), "ingest_rtde_mb_s": round(mb / ours_s, 1),
-            "ratio": round(bare_s / ours_s, 3), "target_ratio": 0.5}
+            "ratio": round(bare_s / ours_s, 3), "target_ratio": GOAL_THROUGHPUT_RATIO,
+            # where the ingest's CPU goes (medians): parse + Parquet encoding is the floor above the bare read
+            "rtde_cpu_s": {k: round(statistics.median(v), 3) for k, v in cpu.items()}}
 
 
 def _child(code: str) -> tuple[float, float, str]:
     """Run ``code`` in a fresh interpreter: (wall s, peak RSS MB, stdout)."""
+    wall, rss, _, out = _child_usage(code)
+    return wall, rss, out
+
+
+def _child_usage(code: str) -> tuple[float, float, float, str]:
+    """Run ``code`` in a fresh interpreter: (wall s, peak RSS MB, CPU s (user + system), stdout)."""
     t0 = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     out, err = proc.stdout.read(), proc.stderr.read()
@@ -219,24 +260,52 @@ def _child(code: str) -> tuple[float, float, str]:
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode:
         raise RuntimeError(f"benchmark child failed: {err.decode()[-2000:]}")
-    return time.perf_counter() - t0, usage.ru_maxrss / 1024.0, out.decode()
+    return (time.perf_counter() - t0, usage.ru_maxrss / 1024.0, usage.ru_utime + usage.ru_stime,
+            out.decode())
+
+
+REUSE_ENV = "FUSIONCTL_BENCH_ONE_HOUR_DIR"
 
 
 def one_hour(tmp: Path) -> dict:
+    """``ingest_run`` of a one-hour recording in a child process against a bare polars.read_csv
+    of its RTDE file in another (the one-hour figures of the module docstring)."""
+    reuse = os.environ.get(REUSE_ENV)
+    run = Path(reuse) if reuse else tmp / "one_hour"
+    reused = (run / "run.toml").is_file()
     t0 = time.perf_counter()
-    run = write_recording(tmp / "one_hour", 3600.0)
-    gen_s = time.perf_counter() - t0
+    if not reused:
+        write_recording(run, 3600.0)
+    gen_s = None if reused else round(time.perf_counter() - t0, 1)
     rtde_file = run / "raw" / "rtde.csv"
-    wall, rss, out = _child(
-        "import json; from fusionctl.stages.ingest import ingest_run\n"
-        f"r = ingest_run({str(run)!r})\n"
-        "print(json.dumps({k: {'offset_s': v.get('offset_s')} for k, v in r.timing['streams'].items()}))")
-    base_wall, base_rss, _ = _child(f"import polars as pl; pl.read_csv({str(rtde_file)!r}, separator=' ')")
-    offsets = json.loads(out.strip().splitlines()[-1])
-    return {"one_hour_rtde_gb": round(rtde_file.stat().st_size / 1e9, 2), "one_hour_generate_s": round(gen_s, 1),
-            "one_hour_ingest_s": round(wall, 1), "one_hour_peak_rss_mb": round(rss),
-            "one_hour_bare_read_peak_rss_mb": round(base_rss), "one_hour_bare_read_s": round(base_wall, 1),
-            "one_hour_target_rss_mb": 2048,
+    wall, rss, cpu, out = _child_usage(
+        "import json, time; from fusionctl.stages.ingest import ingest_run\n"
+        "steps, last = [], [None, time.perf_counter(), time.process_time()]\n"
+        "def note(ev):\n"
+        "    if ev.kind == 'note':\n"
+        "        if last[0] is not None:\n"
+        "            steps.append([last[0], time.perf_counter() - last[1], time.process_time() - last[2]])\n"
+        "        last[:] = [ev.message, time.perf_counter(), time.process_time()]\n"
+        f"r = ingest_run({str(run)!r}, progress=note)\n"
+        "steps.append([last[0], time.perf_counter() - last[1], time.process_time() - last[2]])\n"
+        "print(json.dumps({'steps': steps, 'offsets': {k: {'offset_s': v.get('offset_s')} "
+        "for k, v in r.timing['streams'].items()}}))")
+    # the baseline, best of two (one read of 3 GB on a shared machine can take twice its time)
+    bare = [_child_usage(f"import polars as pl; pl.read_csv({str(rtde_file)!r}, separator=' ')") for _ in range(2)]
+    base_wall, base_rss, base_cpu = min(b[0] for b in bare), max(b[1] for b in bare), min(b[2] for b in bare)
+    child = json.loads(out.strip().splitlines()[-1])
+    offsets = child["offsets"]
+    return {"one_hour_rtde_gb": round(rtde_file.stat().st_size / 1e9, 2), "one_hour_generate_s": gen_s,
+            "one_hour_recording_reused": reused,
+            "one_hour_ingest_s": round(wall, 1), "one_hour_ingest_cpu_s": round(cpu, 1),
+            "one_hour_peak_rss_mb": round(rss),
+            "one_hour_bare_read_s": round(base_wall, 1), "one_hour_bare_read_cpu_s": round(base_cpu, 1),
+            "one_hour_bare_read_peak_rss_mb": round(base_rss),
+            "one_hour_ingest_vs_bare_read": round(wall / base_wall, 1),
+            "one_hour_ingest_vs_bare_read_cpu": round(cpu / base_cpu, 1),
+            "one_hour_goal_vs_bare_read": GOAL_ONE_HOUR_RATIO, "one_hour_target_rss_mb": GOAL_ONE_HOUR_RSS_MB,
+            # wall and CPU s of each step ingest_run announces (the last one: the clock fit and aligned/)
+            "one_hour_steps_wall_cpu_s": {m: [round(w, 1), round(c, 1)] for m, w, c in child["steps"]},
             "one_hour_offset_error_ms": {k: (None if offsets[k]["offset_s"] is None else
                                              round(1e3 * (offsets[k]["offset_s"] - CLOCK_OFFSETS_S[k]), 3))
                                          for k in CLOCK_OFFSETS_S if k in offsets}}
