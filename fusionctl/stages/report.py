@@ -1,7 +1,9 @@
-"""The report stage: a run or campaign folder in, ``report/`` (index.html, figures/,
-recording.rrd) out, written whole and atomically.
+"""The report stage: a run or campaign folder in, ``report/`` (index.html and the figures/
+it shows; the run's recording.rrd when asked, or later on request) out, written whole and
+atomically.
 
     report_run(run_dir) -> Path          # <run>/report/index.html
+    run_recording_file(run_dir)          # <run>/report/recording.rrd, made when missing or stale
     report_campaign(root) -> Path        # <root>/report/index.html
 
 A report renders with whatever the run holds (no truth for a real run, no EKF, no
