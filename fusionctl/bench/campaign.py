@@ -2,6 +2,8 @@
 
 Figures (seconds, measured in this run, in a temporary folder):
   first_run_jobs2_s      simulate + every stage of every run with 2 workers (target 45 s)
+  stage_seconds_first_jobs2  the first run's seconds per stage kind (the simulation included),
+                         summed over runs, and their shares (the issue's table was of such a run)
   stage_seconds_jobs1    where the time goes: seconds per stage kind, summed over runs (also
                          in campaign-summary.json's "stage_seconds"); stage_share_percent_jobs1
                          the same as shares, the estimators together (report: target 20 %)
@@ -158,6 +160,8 @@ def run(quick: bool = False) -> dict:
             "first_run_jobs2_s": round(first_s, 2),
             "timeline_first_jobs2": timeline_figures(first.timeline),
             "schedule_what_if_s (first run's stage seconds, 2 workers)": what_if,
+            "stage_seconds_first_jobs2": first.stage_seconds(),
+            "stage_share_percent_first_jobs2": _shares(first.stage_seconds()),
             "stage_seconds_jobs1": j1.stage_seconds(),
             "stage_share_percent_jobs1": shares,
             "report_share_percent_jobs1": shares.get("report", 0.0),
