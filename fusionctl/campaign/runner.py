@@ -26,7 +26,7 @@ from fusionctl.campaign.pipeline import (Pipeline, check_calibrate_options, chec
 from fusionctl.campaign.plan import CAMPAIGN, plan_graph
 from fusionctl.campaign.root import (MARKER, SWEEP, check_outputs, check_root, clean_state_temporaries, lock_root,
                                      prune_estimates, read_marker, write_campaign_json)
-from fusionctl.campaign.summary import Summary, build_summary, write_summary
+from fusionctl.campaign.summary import Summary, build_summary, summary_evidence, write_summary
 from fusionctl.campaign.tasks import StageFunctions, default_stages
 from fusionctl.config import config_hash
 from fusionctl.errors import FusionError
@@ -103,11 +103,11 @@ def run_campaign(pipeline: str | Path | Pipeline, root: str | Path, *, jobs: int
 
             def write_summary_before_report(ok_deps):
                 # The campaign report reads campaign-summary.json: write it when every run is done.
-                path = write_summary(root, summary_now())
-                # Every other stage has finished (all are upstream of the report): the evidence
-                # the final summary would compute again is this one.
-                with contextlib.suppress(OSError, ValueError):
-                    before_report["evidence"] = json.loads(path.read_text(encoding="utf-8")).get("evidence")
+                # Every other stage has finished (all are upstream of the report): the final
+                # summary keeps this evidence rather than computing it again.
+                summary = summary_now()
+                before_report["evidence"] = summary_evidence(root, summary)
+                write_summary(root, summary, before_report["evidence"])
                 return {}
 
             def summary_inputs():

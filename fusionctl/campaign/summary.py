@@ -164,7 +164,7 @@ def write_summary(root: Path, summary: Summary, evidence: dict[str, Any] | None 
     campaign's evidence when the caller has it (else it is computed or kept, ``_evidence``)."""
     path = root / SUMMARY
     doc = summary.to_json()
-    doc["evidence"] = evidence if evidence is not None else _evidence(root, path, summary)
+    doc["evidence"] = evidence if evidence is not None else summary_evidence(root, summary)
     try:       # plain values but a fresh evidence's numpy numbers: json_safe (numpy) only then
         text = json.dumps(doc, indent=1, sort_keys=True, allow_nan=False)
     except (TypeError, ValueError):
@@ -175,16 +175,17 @@ def write_summary(root: Path, summary: Summary, evidence: dict[str, Any] | None 
     return path
 
 
-def _evidence(root: Path, path: Path, summary: Summary) -> dict[str, Any] | None:
-    """The campaign's evidence (``stages.evidence``). When this invocation ran no stage, every
-    output is the one the last summary's evidence was computed from: that is kept, as
-    computing it imports the report stack (most of a no-change rerun's time through the CLI)."""
+def summary_evidence(root: Path, summary: Summary) -> dict[str, Any] | None:
+    """The campaign's evidence (``stages.evidence``) for ``summary``. When this invocation ran
+    no stage, every output is the one the last summary's evidence was computed from: that is
+    kept, as computing it imports the report stack (most of a no-change rerun's time through
+    the CLI)."""
     if summary.computed_stages == 0 and not summary.failed:
         with contextlib.suppress(OSError, ValueError):
-            old = json.loads(path.read_text(encoding="utf-8"))
+            old = json.loads((Path(root) / SUMMARY).read_text(encoding="utf-8"))
             if isinstance(old, dict) and "evidence" in old and old.get("fusionctl_version") == __version__:
                 return old["evidence"]
     return stage_functions.evidence(root)
 
 
-__all__ = ["RUN_INPUTS", "Summary", "build_summary", "disk_usage", "write_summary"]
+__all__ = ["RUN_INPUTS", "Summary", "build_summary", "disk_usage", "summary_evidence", "write_summary"]
