@@ -149,7 +149,8 @@ def _report_kb(run_dir: Path) -> dict:
     pngs = sum(f.stat().st_size for f in (report / "figures").glob("*.png"))
     rrd, _ = run_recording_file(run_dir)
     return {"page_kb": round(page / 1e3, 1), "page_with_figures_kb": round((page + pngs) / 1e3, 1),
-            "recording_kb": round(rrd.stat().st_size / 1e3, 1)}
+            "figures_kb": round(pngs / 1e3, 1), "recording_kb": round(rrd.stat().st_size / 1e3, 1),
+            "page_with_figures_vs_target_600kb": round((page + pngs) / 600e3, 2)}
 
 
 def run(quick: bool = False) -> dict:
@@ -205,10 +206,8 @@ def run(quick: bool = False) -> dict:
         workers_cpu = (children1.ru_utime + children1.ru_stime) - (children0.ru_utime + children0.ru_stime)
         rows = sum(1 for _ in (extra / "estimates").glob("*.parquet"))
         parts = _parts_cpu(one, repeats)
-        page_bytes = (one / "report" / "index.html").stat().st_size
-        pngs = sum(f.stat().st_size for f in (one / "report" / "figures").glob("*.png"))
-        embedded = report_run(one, self_contained=True).stat().st_size
-        rrd = _report_kb(one)["recording_kb"] * 1e3
+        sizes = _report_kb(one)
+        embedded = report_run(one, self_contained=True).stat().st_size     # replaces one's report/
     figures = {
         "run_report_first_s": round(first, 3),
         "run_report_s": round(warm, 3),
@@ -231,12 +230,12 @@ def run(quick: bool = False) -> dict:
         "paper_warm_vs_batch_warm (3 estimators)": round(paper_warm / reuse_warm, 2) if reuse_warm > 0 else None,
         **{f"paper_{k}_{path}": v[k] for path, v in paper_sizes.items()
            for k in ("page_kb", "page_with_figures_kb", "recording_kb")},
-        "run_page_kb": round(page_bytes / 1e3, 1),
-        "run_page_with_figures_kb": round((page_bytes + pngs) / 1e3, 1),
+        "run_page_kb": sizes["page_kb"],
+        "run_page_with_figures_kb": sizes["page_with_figures_kb"],
         "run_page_self_contained_kb (baseline: figures embedded)": round(embedded / 1e3, 1),
-        "run_page_with_figures_vs_target_600kb": round((page_bytes + pngs) / 600e3, 2),
-        "run_figures_png_kb": round(pngs / 1e3, 1),
-        "run_recording_kb": round(rrd / 1e3, 1),
+        "run_page_with_figures_vs_target_600kb": sizes["page_with_figures_vs_target_600kb"],
+        "run_figures_png_kb": sizes["figures_kb"],
+        "run_recording_kb": sizes["recording_kb"],
         "run_duration_s": round(run_s, 1),
         "campaign_runs": n_runs,
         "campaign_page_s": round(page, 3),
