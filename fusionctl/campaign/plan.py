@@ -26,6 +26,7 @@ from fusionctl.campaign.pipeline import FIT, NONE, Pipeline
 from fusionctl.campaign.plugins import plugin_identity
 from fusionctl.campaign.root import CALIBRATION_FILE, REGISTRATION_FILE
 from fusionctl.campaign.tasks import StageFunctions
+from fusionctl.campaign.timeline import dependants
 from fusionctl.errors import ConfigError, FusionError
 from fusionctl.io.digest import file_sha256
 
@@ -243,10 +244,7 @@ def critical_path_first(nodes: list[Node]) -> list[Node]:
     ingests, the ingests before the estimators, ...). Ties keep the order of ``nodes``.
     """
     by_id = {n.id: n for n in nodes}
-    children: dict[str, list[str]] = {n.id: [] for n in nodes}
-    for n in nodes:
-        for d in n.deps:
-            children[d].append(n.id)
+    children = dependants(nodes)
     remaining: dict[str, float] = {}
     for nid in reversed(list(TopologicalSorter({n.id: n.deps for n in nodes}).static_order())):
         remaining[nid] = stage_cost(by_id[nid]) + max((remaining[c] for c in children[nid]), default=0.0)

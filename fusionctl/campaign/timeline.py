@@ -102,6 +102,16 @@ def timeline(nodes: Iterable[_Node], states: Mapping[str, Any], *, workers: int,
     }
 
 
+def dependants(nodes: Iterable[_Node]) -> dict[str, list[str]]:
+    """Node id -> the ids of the nodes that list it among their ``deps``, in list order."""
+    nodes = list(nodes)
+    children: dict[str, list[str]] = {n.id: [] for n in nodes}
+    for n in nodes:
+        for d in n.deps:
+            children[d].append(n.id)
+    return children
+
+
 def list_schedule(nodes: Iterable[_Node], seconds: Mapping[str, float], workers: int) -> float:
     """The wall time (s) of running ``nodes`` on ``workers`` workers when every free worker takes
     the first ready node in the list order (the graph runner's rule) and node ``id`` takes
@@ -110,10 +120,7 @@ def list_schedule(nodes: Iterable[_Node], seconds: Mapping[str, float], workers:
     workers = max(1, workers)
     index = {n.id: i for i, n in enumerate(nodes)}
     waiting = {n.id: set(n.deps) for n in nodes}
-    children: dict[str, list[str]] = {n.id: [] for n in nodes}
-    for n in nodes:
-        for d in n.deps:
-            children[d].append(n.id)
+    children = dependants(nodes)
     ready = sorted((nid for nid, deps in waiting.items() if not deps), key=index.__getitem__)
     running: list[tuple[float, int, str]] = []        # (end, position, id)
     now = 0.0
@@ -131,4 +138,4 @@ def list_schedule(nodes: Iterable[_Node], seconds: Mapping[str, float], workers:
     return now
 
 
-__all__ = ["critical_path", "list_schedule", "timeline"]
+__all__ = ["critical_path", "dependants", "list_schedule", "timeline"]
