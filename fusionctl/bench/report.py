@@ -23,6 +23,9 @@ Floors: ``figure_floor_cpu_s`` draws the same figures (the same sizes and axes g
 and encodes them the same way: what matplotlib's axes, ticks, labels and the PNG cost before
 a single line is drawn. ``figure_floor_reused_cpu_s`` is the same on reused figures: what a
 warm run still pays before its data (drawing the ticks' labels and lines, the PNG encoding).
+``paper_profile_cpu_shares``: one warm paper-like run report under cProfile, each function's
+own time by kind of work (``PROFILE_KINDS``): how much is matplotlib's text, how much the
+Agg rasteriser, the PNG, matplotlib's Python and the project's own reading and data.
 Sizes: ``run_page_kb`` is index.html alone and ``run_page_with_figures_kb`` what a browser
 loads for it (index.html and the figures/*.png it shows; goal 600 KB); the self-contained
 page (``--self-contained``, figures embedded) is the same-run baseline; the recording is
@@ -139,6 +142,42 @@ PAPER_ESTIMATORS = ("rpd", "fk-nominal", "fk-calibrated", "complementary", "ekf-
                     "ekf-paper")   # the paper campaign's (fusionctl/pipelines/walderich2024.toml)
 
 
+# Where a warm run report's CPU goes, by kind of work: each profiled function's own time
+# (cProfile's tottime) goes to the first kind whose pattern its file or name contains.
+PROFILE_KINDS = (
+    ("text (layout, glyphs, fonts)", ("ft2font", "matplotlib/text.py", "font_manager", "_text_helpers", "textpath",
+                                      "draw_text", "_draw_text", "get_sfnt_table", "mathtext")),
+    ("rasterising (Agg paths, markers, fills)", ("_backend_agg", "draw_path", "draw_markers", "draw_image")),
+    ("PNG (quantise, zlib)", ("ImagingEncoder", "quantize", "PIL/")),
+    ("matplotlib's Python (artists, transforms, ticks)", ("matplotlib",)),
+    ("reading and data (fusionctl, numpy, polars, pyarrow)", ("fusionctl", "numpy", "polars", "pyarrow",
+                                                             "ufunc", "ndarray")),
+)
+
+
+def _profile_kinds(run_dir: Path) -> dict:
+    """Shares of a warm run report's profiled CPU by kind of work (``PROFILE_KINDS``; the rest
+    is "other": builtins, jinja2, the interpreter). cProfile inflates Python calls against C
+    ones, so the text and rasterising shares are, if anything, understated."""
+    import cProfile
+    import pstats
+
+    from fusionctl.stages.report import report_run
+
+    report_run(run_dir)                   # warm: the figure pool filled, imports paid
+    profiler = cProfile.Profile()
+    profiler.enable()
+    report_run(run_dir)
+    profiler.disable()
+    own = {}
+    for (path, _line, name), (_cc, _nc, tottime, _ct, _callers) in pstats.Stats(profiler).stats.items():
+        where = f"{path}:{name}"
+        kind = next((k for k, pats in PROFILE_KINDS if any(p in where for p in pats)), "other")
+        own[kind] = own.get(kind, 0.0) + tottime
+    total = sum(own.values())
+    return {kind: round(own.get(kind, 0.0) / total, 3) for kind in [k for k, _ in PROFILE_KINDS] + ["other"]}
+
+
 def _report_kb(run_dir: Path) -> dict:
     """KB of a rendered run report: index.html, with the figures it shows, and the recording
     (made on request, as ``fusionctl view`` does)."""
@@ -186,6 +225,7 @@ def run(quick: bool = False) -> dict:
                  for k, p in enumerate(("triangle", "circle", "iso", "triangle")[: 2 if quick else 4])]
         paper_first, paper_warm = _batch_cpu(paper, reuse=True)
         paper_sizes = {p.name.removeprefix("paper-"): _report_kb(p) for p in paper}
+        paper_profile = _profile_kinds(paper[0])
         load, _ = _best(lambda: load_run(one), repeats)
         robot_t = load_run(one).streams[0].t
         run_s = float(robot_t[-1] - robot_t[0])
@@ -228,6 +268,7 @@ def run(quick: bool = False) -> dict:
         "paper_first_run_cpu_s (empty figure pool)": round(paper_first, 3),
         "paper_warm_per_run_cpu_s (goal 1 CPU-s)": round(paper_warm, 3),
         "paper_warm_vs_batch_warm (3 estimators)": round(paper_warm / reuse_warm, 2) if reuse_warm > 0 else None,
+        "paper_profile_cpu_shares (a warm run report, own time by kind)": paper_profile,
         **{f"paper_{k}_{path}": v[k] for path, v in paper_sizes.items()
            for k in ("page_kb", "page_with_figures_kb", "recording_kb")},
         "run_page_kb": sizes["page_kb"],

@@ -22,6 +22,11 @@ from fusionctl.report.drawing import (
 )
 from fusionctl.report.model import RunData, Trace, colour, estimator_family, estimator_order
 
+# Time series decimated to a minimum and a maximum per pixel column are drawn without
+# anti-aliasing: they are vertical strokes a pixel apart, so smoothing their edges shows
+# nothing, while its blended shades are most of a noisy series' PNG bytes (the error and
+# stream figures 2.2x smaller, issue #17's 600 KB page). Paths in space keep it.
+DENSE_LINE_ANTIALIASED = False
 MAX_LINE_POINTS = 3000    # per line: ~3 per pixel of a 10 in figure (min/max kept where it matters)
 VERTEX_GAP_M = 0.5e-3  # Fig. 9 detail: left out on either side of an interior waypoint
 ARROW = "#e0201b"  # the paper marks the direction of motion with a red arrow
@@ -404,7 +409,8 @@ def errors_over_time(data: RunData, ref: str) -> Figure:
             t, e = break_at_gaps(es.t[keep], es.e[keep, i])
             for j, offset in enumerate((0.0, mean[i])):
                 ax = axes[i, j]
-                ax.plot(t, (e - offset) * 1e6, color=colour(name), lw=0.7, label=safe_label(label) if i == 0 else None)
+                ax.plot(t, (e - offset) * 1e6, color=colour(name), lw=0.7, antialiased=DENSE_LINE_ANTIALIASED,
+                        label=safe_label(label) if i == 0 else None)
             if es.sigma is not None:
                 sl = analysis.decimate(len(es.t), columns)
                 ts, sig = break_at_gaps(es.t[sl], es.sigma[sl, i])
@@ -517,7 +523,7 @@ def streams_figure(data: RunData) -> Figure:
         for k, (label, v) in enumerate(p.columns.items()):
             keep = analysis.minmax_indices(v, columns)     # spikes stay visible
             t, y = break_at_gaps(p.t[keep], np.asarray(v, dtype=float)[keep])
-            ax.plot(t, y, lw=0.8, color=cmap(k % 10), label=safe_label(label))
+            ax.plot(t, y, lw=0.8, color=cmap(k % 10), antialiased=DENSE_LINE_ANTIALIASED, label=safe_label(label))
         if p.key == "tracker":
             lost = ~np.all(np.isfinite(np.column_stack(list(p.columns.values()))), axis=1)
             if lost.any():

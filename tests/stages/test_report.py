@@ -652,7 +652,8 @@ def test_recording_error_entities_share_a_time_column_only_when_the_samples_agre
 def test_figure_pngs_keep_every_source_colour_in_their_small_palette(runs):
     """The PNGs are quantised to drawing.PNG_COLOURS colours: the background stays exactly white,
     and every estimator's colour (fusionctl.report.model.colour) is still in the palette, exact
-    where it fills bars and within a few RGB levels where it is a thin anti-aliased line."""
+    where it fills bars and where it is a decimated time series (drawn without anti-aliasing,
+    run_figures.DENSE_LINE_ANTIALIASED)."""
     from PIL import Image
     import io
 
@@ -665,7 +666,7 @@ def test_figure_pngs_keep_every_source_colour_in_their_small_palette(runs):
     data = load_run(tri)
     with palette_for(data.estimators):
         wanted = {n: np.array(to_rgb(colour(n))) * 255 for n in data.estimators}
-    for fig, tolerance in (("bars_tracker", 2.0), ("errors_tracker", 6.0)):
+    for fig, tolerance in (("bars_tracker", 0.0), ("errors_tracker", 0.0)):
         im = Image.open(io.BytesIO((tri / "report" / "figures" / f"{fig}.png").read_bytes()))
         assert im.mode == "P"
         used = np.unique(np.asarray(im))
