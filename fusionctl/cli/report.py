@@ -8,7 +8,7 @@ import json
 
 import click
 
-from fusionctl.cli._common import jobs_option, json_option, resolve_jobs
+from fusionctl.cli._common import jobs_option, json_option, resolve_jobs, runs_failed
 from fusionctl.cli._progress import report_progress
 
 
@@ -39,7 +39,7 @@ def command(paths: tuple[Path, ...], runs: str, recording: bool, self_contained:
       fusionctl report my-campaign --runs all -j 2
       fusionctl report runs/triangle_f150_r01 --recording --self-contained
     """
-    from fusionctl.errors import ConfigError, FusionError, ReportError
+    from fusionctl.errors import ConfigError, FusionError
     from fusionctl.stages.report import report
 
     folders = [p for p in paths if p.is_dir()]
@@ -48,7 +48,7 @@ def command(paths: tuple[Path, ...], runs: str, recording: bool, self_contained:
             click.echo(f"note: skipped {p}: not a folder", err=True)
     if not folders:
         raise ConfigError("no run or campaign folder given")
-    failures: list[FusionError] = []
+    failures: list[tuple[Path, FusionError]] = []
     pages, failed = [], []
     for folder in folders:
         try:
@@ -58,7 +58,7 @@ def command(paths: tuple[Path, ...], runs: str, recording: bool, self_contained:
             if len(folders) == 1:
                 raise
             click.secho(f"failed: {folder}: {exc}", fg="red", err=True)
-            failures.append(exc)
+            failures.append((folder, exc))
             failed.append({"path": str(folder), "error": str(exc)})
             continue
         pages.append(str(page))
@@ -68,5 +68,5 @@ def command(paths: tuple[Path, ...], runs: str, recording: bool, self_contained:
         click.echo(json.dumps({"pages": pages, "failed": failed,
                                "skipped": [str(p) for p in paths if not p.is_dir()]}, indent=2))
     if failures:
-        cls = ConfigError if any(f.exit_code == 2 for f in failures) else ReportError
-        raise cls(f"{len(failures)} of {len(folders)} reports failed (see above)")
+        raise runs_failed(len(failures), len(folders), "reports", [str(f) for f, _ in failures],
+                          "the others were written.", [e.exit_code for _, e in failures])

@@ -535,6 +535,27 @@ def test_cli_report_run_and_detection(tmp_path):
     assert res.exit_code == 2 and "skipped" in res.output
 
 
+def test_cli_report_batch_exits_as_every_batch_command_does(tmp_path):
+    """A batch of folders: each failure is printed as it happens, the others are still
+    written, and the exit is 1 when any failure was a processing error, 2 when every one was
+    a usage or config error (cli._common.runs_failed, as ingest, run and evaluate do)."""
+    good = write_synthetic_run(tmp_path / "good", estimators=("rpd",), truth=False, tracker=False, seed=11)
+    unevaluated = write_synthetic_run(tmp_path / "unevaluated", estimators=("rpd",), seed=9)
+    (unevaluated / "evaluation" / "metrics.json").unlink()
+    (tmp_path / "empty").mkdir()
+
+    res = CliRunner().invoke(cli, ["report", str(good), str(tmp_path / "empty")])
+    assert res.exit_code == 2, res.output
+    assert (good / "report" / "index.html").is_file()
+    assert f"1 of 2 reports failed ({tmp_path / 'empty'}); the others were written." in res.output
+
+    res = CliRunner().invoke(cli, ["report", str(tmp_path / "empty"), str(unevaluated), str(good)])
+    assert res.exit_code == 1, res.output
+    assert "fusionctl evaluate" in res.output and "neither a run directory" in res.output
+    assert "2 of 3 reports failed" in res.output
+    assert not (unevaluated / "report" / "index.html").exists()
+
+
 def test_cli_view(runs, monkeypatch, tmp_path):
     tri = tmp_path / "tri"
     shutil.copytree(runs["tri"], tri)
