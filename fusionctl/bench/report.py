@@ -289,4 +289,26 @@ def run(quick: bool = False) -> dict:
         "campaign_run_reports_cpu_s (workers)": round(workers_cpu, 2),
         "estimators_per_run": rows,
     }
+    figures.update(_goals(paper_warm, reuse_warm, parts, paper_sizes))
     return figures
+
+
+GOAL_RUN_REPORT_CPU_S = 1.0     # issue #17: per run report, the same figures and tables
+GOAL_RUN_PAGE_KB = 600.0        # ... and what a browser loads for a run page
+
+
+def _goals(paper_warm: float, warm: float, parts: dict, paper_sizes: dict) -> dict:
+    """Issue #17's report goals, each beside the floor or baseline of this run it is judged by."""
+    def met(ok: bool) -> str:
+        return "met" if ok else "NOT met"
+
+    floor = parts["figure_floor_reused_cpu_s (same axes, no data, reused figures)"]
+    largest = max(v["page_with_figures_kb"] for v in paper_sizes.values())
+    return {
+        "goal_run_report_cpu": (f"{paper_warm:.2f} CPU-s warm with the paper's 7 estimators, {warm:.2f} with 3 "
+                                f"(goal <= {GOAL_RUN_REPORT_CPU_S}): {met(paper_warm <= GOAL_RUN_REPORT_CPU_S)}; "
+                                f"floor: the same axes drawn with no data {floor:.2f} CPU-s (reused figures); "
+                                f"where the rest goes: paper_profile_cpu_shares"),
+        "goal_run_page_kb": (f"largest 7-estimator page with its figures {largest:.0f} KB "
+                             f"(goal <= {GOAL_RUN_PAGE_KB:.0f}): {met(largest <= GOAL_RUN_PAGE_KB)}"),
+    }
