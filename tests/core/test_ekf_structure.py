@@ -8,6 +8,7 @@ benchmark's arithmetic floor as a filter (its two update forms give the same cov
 """
 
 import dataclasses
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -17,7 +18,11 @@ from fusionctl.core.filters.ekf import EKFSettings, prepare, run_ekf, tcp_from_r
 from fusionctl.core.filters.ekf_compiled import (
     SENSOR_IMU,
     SENSOR_OPTICAL,
+    UNIT_ROUNDOFF,
+    _gram_update,
     _joseph,
+    _solve_residual_negligible,
+    _solve_upper,
     _update,
     build_process,
     chain_frames,
@@ -186,6 +191,69 @@ def test_the_cholesky_joseph_form_equals_the_dense_joseph_for_any_gain(m, n):
             np.testing.assert_allclose(got[False], got[True], rtol=0, atol=1e-14 * np.abs(want).max())
             if perturbed:   # the gain's error is second order in Joseph, first order in the short form
                 assert np.abs(short - want).max() > 1e3 * np.abs(got[False] - want).max()
+
+
+@pytest.mark.parametrize("n", [18, 33])
+@pytest.mark.parametrize("m", [1, 2, 3, 4, 5, 6])
+def test_the_gram_update_gives_the_bits_of_one_row_per_pass(m, n):
+    """P - U^T U (+ E^T E) by two rows of U per pass: each entry's products in row order, as
+    plain IEEE arithmetic one product at a time (Python floats); mirrored to the bit."""
+    P, U, E = _spd(n), RNG.normal(size=(6, n)) * 1e-2, RNG.normal(size=(6, n)) * 1e-9
+    for with_e in (False, True):
+        want = P.copy()
+        for i in range(n):
+            for j in range(i + 1):
+                v = float(P[i, j])
+                for r in range(m):
+                    v = v - float(U[r, i]) * float(U[r, j])
+                if with_e:
+                    for r in range(m):
+                        v = v + float(E[r, i]) * float(E[r, j])
+                want[i, j] = want[j, i] = v
+        got = P.copy()
+        _gram_update(got, m, U, E, with_e)
+        assert np.array_equal(got, want)
+
+
+@pytest.mark.parametrize("n", [18, 33])
+@pytest.mark.parametrize("m", [1, 3, 4, 6])
+def test_the_rounding_bound_proves_the_gain_residual_negligible_as_forming_it_does(m, n):
+    """K^T = L^-T U by back substitution: its exact residual E = L^T K^T - U (rational
+    arithmetic on the doubles) is within the bound of ``_solve_residual_negligible`` (without
+    its factor 2), that bound proves E negligible at the filter's scales, and the Joseph update
+    that relies on it (``solved``) gives the bits of the one that forms and measures E. A
+    variance the bound cannot cover, or a non-finite gain, makes it form E."""
+    for trial in range(3):
+        P = _spd(n)
+        H = RNG.normal(size=(m, n)) * RNG.uniform(0.1, 10.0, n)
+        S = H @ P @ H.T + np.diag(RNG.uniform(1e-8, 1e-6, m)) * np.abs(H @ P @ H.T).max()
+        L = np.zeros((6, 6))
+        L[:m, :m] = np.linalg.cholesky(S)
+        U = np.zeros((6, n))
+        U[:m] = np.linalg.solve(L[:m, :m], H @ P)
+        KT = U.copy()
+        _solve_upper(L, m, KT, n)
+        gamma = (m + 1) * UNIT_ROUNDOFF / (1 - (m + 1) * UNIT_ROUNDOFF)
+        lf2 = sum(Fraction(v) ** 2 for v in L[:m, :m].ravel())
+        for i in range(n):
+            e = [sum(Fraction(L[k, r]) * Fraction(KT[k, i]) for k in range(r, m)) - Fraction(U[r, i])
+                 for r in range(m)]
+            e2 = sum(v * v for v in e)
+            assert e2 <= Fraction(gamma) ** 2 * lf2 * sum(Fraction(KT[r, i]) ** 2 for r in range(m))
+            assert e2 <= Fraction(1e-20) * Fraction(P[i, i])
+        assert _solve_residual_negligible(P, m, L, KT, np.empty(n))
+        got = {}
+        for solved in (False, True):
+            Pn = P.copy()
+            assert not _joseph(Pn, m, L, U, KT, np.empty((6, n)), False, solved)
+            got[solved] = Pn
+        assert np.array_equal(got[True], got[False])
+        Pz = P.copy()
+        Pz[3, 3] = 0.0                     # a variance no bound on a nonzero gain column covers
+        assert not _solve_residual_negligible(Pz, m, L, KT, np.empty(n))
+        KTn = KT.copy()
+        KTn[0, 5] = np.nan
+        assert not _solve_residual_negligible(P, m, L, KTn, np.empty(n))
 
 
 @pytest.mark.parametrize("n", [18, 33])

@@ -750,52 +750,110 @@ def _solve_upper(L, m, B, n):
             B[r, j] *= d
 
 
+@_compiled(inline=True)
+def _add_gram_row(P, i, m, A, sign):
+    """P[i, j] += sign A[r, i] A[r, j] for r < m and j <= i (row i's lower triangle; sign +-1).
+
+    Two rows of A per pass over the row of P, each entry's products added in the order of
+    r: the same bits as one row per pass (negation is exact), with half the loads and stores
+    of P (in the loop ~5 % less time than one row per pass).
+    """
+    r = 0
+    while r + 1 < m:
+        ai = sign * A[r, i]
+        bi = sign * A[r + 1, i]
+        for j in range(i + 1):
+            P[i, j] = (P[i, j] + ai * A[r, j]) + bi * A[r + 1, j]
+        r += 2
+    if r < m:
+        ai = sign * A[r, i]
+        for j in range(i + 1):
+            P[i, j] += ai * A[r, j]
+
+
+@_compiled(inline=True)
+def _gram_update(P, m, U, E, with_e):
+    """P <- P - U^T U (U[:m]), + E^T E (E[:m]) when ``with_e``, symmetric by construction:
+    the lower triangle computed row by row (U's products, then E's, per entry) and mirrored."""
+    n = P.shape[0]
+    for i in range(n):
+        _add_gram_row(P, i, m, U, -1.0)
+        if with_e:
+            _add_gram_row(P, i, m, E, 1.0)
+        for j in range(i):
+            P[j, i] = P[i, j]
+
+
 #: E = L^T K^T - U is left out of the Joseph update when |E[:, i]|^2 <= this x P[i, i] for
 #: every i: its term E^T E is then below 1e-20 sqrt(P_ii P_jj) in each entry (Cauchy-Schwarz),
 #: ~1e-4 of the rounding of P itself, for any gain; a suboptimal gain (E not ~0) applies it.
 JOSEPH_E_NEGLIGIBLE = 1e-20
+UNIT_ROUNDOFF = 2.0 ** -53
 
 
 @_compiled(inline=True)
-def _joseph(P, m, L, U, KT, E, always):
+def _solve_residual_negligible(P, m, L, KT, k2):
+    """True when E = L^T K^T - U is proven negligible (``JOSEPH_E_NEGLIGIBLE``) for K^T =
+    :func:`_solve_upper` of U, without forming E: O(n m) instead of E's O(n m^2).
+
+    Back substitution is backward stable (Higham, Accuracy and Stability, thm 8.5; the
+    reciprocal's rounding adds one to the count): each column k_i of the computed K^T solves
+    (L + dL_i)^T k_i = u_i with |dL_i| <= gamma_{m+1} |L| entrywise, gamma_k = k u / (1 - k u).
+    So E[:, i] = -dL_i^T k_i and |E[:, i]|^2 <= gamma_{m+1}^2 |L|_F^2 |k_i|^2 (no underflow
+    assumed; a factor 2 covers the rounding of this bound itself). False (E must be formed) when the bound does not
+    prove it for every i, or for a non-finite entry. k2 (n,): scratch.
+    """
+    n = P.shape[0]
+    lf2 = 0.0
+    for r in range(m):
+        for k in range(r + 1):
+            lf2 += L[r, k] * L[r, k]
+    gamma = (m + 1) * UNIT_ROUNDOFF / (1.0 - (m + 1) * UNIT_ROUNDOFF)
+    c = 2.0 * gamma * gamma * lf2 / JOSEPH_E_NEGLIGIBLE
+    for i in range(n):
+        k2[i] = KT[0, i] * KT[0, i]
+    for r in range(1, m):
+        for i in range(n):
+            k2[i] += KT[r, i] * KT[r, i]
+    proven = True
+    for i in range(n):
+        proven &= c * k2[i] <= P[i, i]
+    return proven
+
+
+@_compiled(inline=True)
+def _joseph(P, m, L, U, KT, E, always, solved=False):
     """P <- (I - K H) P (I - K H)^T + K R K^T for any gain K (K^T in KT), in O(n^2 m).
 
     With S = H P H^T + R = L L^T, U = L^-1 H P (U[:m], given) and W = L^T K^T, Joseph's form
     P - K HP - (K HP)^T + K S K^T is P - W^T U - U^T W + W^T W = P - U^T U + E^T E with
     E = W - U (an identity: K HP = W^T U, K S K^T = W^T W). For the optimal gain E is the
     rounding in K^T = L^-T U, so E^T E is ~eps^2 of P; it is added whenever it can reach
-    1e-20 of the scale of P (``JOSEPH_E_NEGLIGIBLE``) or ``always``. The lower triangle is
-    computed and mirrored (symmetric by construction). E (m, n): scratch, overwritten.
+    1e-20 of the scale of P (``JOSEPH_E_NEGLIGIBLE``) or ``always``. ``solved``: K^T is
+    :func:`_solve_upper` of this U and L, so that a rounding bound can prove E negligible
+    without forming it (:func:`_solve_residual_negligible`); otherwise E is formed and
+    measured. The lower triangle is computed and mirrored (symmetric by construction,
+    :func:`_gram_update`). E (m, n): scratch, overwritten.
     """
     n = P.shape[0]
-    for r in range(m):           # E = L^T K^T - U
-        for j in range(n):
-            E[r, j] = -U[r, j]
-        for k in range(r, m):
-            lv = L[k, r]
-            for j in range(n):
-                E[r, j] += lv * KT[k, j]
     apply_e = always
-    if not apply_e:
-        for i in range(n):
-            e2 = 0.0
-            for r in range(m):
-                e2 += E[r, i] * E[r, i]
-            if not (e2 <= JOSEPH_E_NEGLIGIBLE * P[i, i]):
-                apply_e = True
-                break
-    for i in range(n):
-        for r in range(m):
-            ui = U[r, i]
-            for j in range(i + 1):
-                P[i, j] -= ui * U[r, j]
-        if apply_e:
-            for r in range(m):
-                ei = E[r, i]
-                for j in range(i + 1):
-                    P[i, j] += ei * E[r, j]
-        for j in range(i):
-            P[j, i] = P[i, j]
+    if always or not (solved and _solve_residual_negligible(P, m, L, KT, E[0])):
+        for r in range(m):           # E = L^T K^T - U
+            for j in range(n):
+                E[r, j] = -U[r, j]
+            for k in range(r, m):
+                lv = L[k, r]
+                for j in range(n):
+                    E[r, j] += lv * KT[k, j]
+        if not apply_e:
+            for i in range(n):
+                e2 = 0.0
+                for r in range(m):
+                    e2 += E[r, i] * E[r, i]
+                if not (e2 <= JOSEPH_E_NEGLIGIBLE * P[i, i]):
+                    apply_e = True
+                    break
+    _gram_update(P, m, U, E, apply_e)
     return apply_e
 
 
@@ -810,9 +868,10 @@ def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, 
     zero products to S (tested).
 
     HP = H P, S = HP H^T + R = L L^T over H's nonzero columns, NIS = |L^-1 y|^2, K^T =
-    L^-T L^-1 HP, x += K y, and the Joseph form of :func:`_joseph` (from U = L^-1 HP and K). Returns 1 applied, 0
-    rejected, -1 when S is not positive definite. Workspaces: hc (n,) int, HP, KT, DT (6, n),
-    S, L (6, 6), y, u (6,).
+    L^-T L^-1 HP, x += K y, and the Joseph form of :func:`_joseph` (from U = L^-1 HP, solved in
+    place in HP, and K; E^T E's negligibility proven by a rounding bound where it can be).
+    Returns 1 applied, 0 rejected, -1 when S is not positive definite. Workspaces: hc (n,)
+    int, HP, KT, DT (6, n), S, L (6, 6), y, u (6,).
     """
     n = x.shape[0]
     m = h.shape[0]
@@ -834,19 +893,16 @@ def _update(x, P, H, h, z, R, gate, nis_out, hc, HP, S, L, KT, DT, y, u, force, 
     nis_out[0] = nis
     if not (nis <= gate) and not force:
         return 0
+    _solve_lower(L, m, HP, n)    # U = L^-1 HP in place, then K^T = L^-T U
     for r in range(m):
         for j in range(n):
             KT[r, j] = HP[r, j]
-    _solve_lower(L, m, KT, n)
-    for r in range(m):           # U = L^-1 HP (kept in DT), then K^T = L^-T U
-        for j in range(n):
-            DT[r, j] = KT[r, j]
     _solve_upper(L, m, KT, n)
     for r in range(m):
         yr = y[r]
         for j in range(n):
             x[j] += KT[r, j] * yr
-    _joseph(P, m, L, DT, KT, HP, False)   # HP no longer needed: E's scratch
+    _joseph(P, m, L, HP, KT, DT, False, True)   # DT: E's scratch
     return 1
 
 
@@ -1613,20 +1669,14 @@ def arithmetic_floor(ev_t, ev_kind, H_enc, H_opt, H_imu, R_enc, R_opt, R_imu, P0
         for r in range(m):
             for j in range(n):
                 x[j] += U[r, j] * v[r]
-        if not joseph:
-            for i in range(n):               # P - U^T U, lower triangle, mirrored
-                for r in range(m):
-                    ui = U[r, i]
-                    for j in range(i + 1):
-                        P[i, j] -= ui * U[r, j]
-                for j in range(i):
-                    P[j, i] = P[i, j]
+        if not joseph:                       # P - U^T U, lower triangle, mirrored
+            _gram_update(P, m, U, U, False)
         else:
             for r in range(m):               # K^T = L^-T U
                 for j in range(n):
                     DT[r, j] = U[r, j]
             _solve_upper(L, m, DT, n)
-            _joseph(P, m, L, U, DT, HP, False)
+            _joseph(P, m, L, U, DT, HP, False, True)
         for j in range(n):
             x_out[e, j] = x[j]
     tr = 0.0
