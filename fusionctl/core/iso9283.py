@@ -49,6 +49,7 @@ chord over ``velocity_window_s`` divided by its duration:
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -209,14 +210,42 @@ def _outward_deviation(x: np.ndarray, path: np.ndarray, n_o: np.ndarray) -> np.n
     length2 = np.einsum("ij,ij->i", seg, seg)
     keep = length2 > 0
     a, seg, length2 = path[:-1][keep], seg[keep], length2[keep]
+    foot_all = np.empty((len(x), 3))
+    if len(a):
+        lo, hi = _segment_windows(x, a, float(np.sqrt(length2.max())))
+    for k0 in range(0, len(x), _WINDOW_POINTS):
+        xb = x[k0:k0 + _WINDOW_POINTS]
+        # Only the segments that can hold a nearest foot of these points (argmin: the first
+        # nearest, as over the whole path, since every segment as near as that one is inside).
+        j0, j1 = (int(lo[k0:k0 + len(xb)].min()), int(hi[k0:k0 + len(xb)].max())) if len(a) else (0, 0)
+        aw, sw = a[j0:j1], seg[j0:j1]
+        w = np.clip(np.einsum("kij,ij->ki", xb[:, None, :] - aw[None], sw) / length2[j0:j1], 0.0, 1.0)
+        foot = aw[None] + w[..., None] * sw[None]
+        j = np.argmin(np.linalg.norm(xb[:, None, :] - foot, axis=2), axis=1)
+        foot_all[k0:k0 + len(xb)] = foot[np.arange(len(xb)), j]
     out = np.empty(len(x))
     for k0 in range(0, len(x), 256):
-        xb = x[k0:k0 + 256]
-        w = np.clip(np.einsum("kij,ij->ki", xb[:, None, :] - a[None], seg) / length2, 0.0, 1.0)
-        foot = a[None] + w[..., None] * seg[None]
-        j = np.argmin(np.linalg.norm(xb[:, None, :] - foot, axis=2), axis=1)
-        out[k0:k0 + 256] = (xb - foot[np.arange(len(xb)), j]) @ n_o
+        out[k0:k0 + 256] = (x[k0:k0 + 256] - foot_all[k0:k0 + 256]) @ n_o
     return out
+
+
+_WINDOW_POINTS = 16     # points per block of _outward_deviation: consecutive samples, a few mm of path
+
+
+def _segment_windows(x: np.ndarray, a: np.ndarray, longest: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per point of ``x`` the index range [lo, hi) of the segments (starts ``a``, none longer
+    than ``longest``, m) that can hold its nearest foot: a segment's points lie within
+    ``longest`` of its start, and the nearest start is itself a point of the path, so no
+    segment whose start is farther than (nearest start + longest) is nearer (1e-9 m of slack
+    for rounding)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(a)
+    nearest, _ = tree.query(x)
+    near = tree.query_ball_point(x, nearest + longest + 1e-9)
+    lo = np.fromiter((min(js) for js in near), np.int64, len(x))
+    hi = np.fromiter((max(js) + 1 for js in near), np.int64, len(x))
+    return lo, hi
 
 
 def _time_at_arc(t: np.ndarray, s: np.ndarray, s_query: np.ndarray) -> np.ndarray:
@@ -268,6 +297,93 @@ def _speed(t: np.ndarray, x: np.ndarray, window_s: float) -> tuple[np.ndarray, n
     return t[ok], v
 
 
+@dataclass(frozen=True)
+class _CommandedGeometry:
+    """What path_characteristics derives from the commanded path alone (m): its arc length,
+    corners, AT/RT stations with their points and unit normals, and per corner the
+    outgoing leg to its middle (a polyline from the corner point) and the outward unit n_o."""
+
+    s: np.ndarray
+    total: float
+    corners: list[Corner]
+    stations: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    legs: list[tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class _RepetitionTiming:
+    """One repetition's commanded time series against the geometry (s): when it passes each
+    station, and per corner the passages of the middles of the adjacent legs."""
+
+    station_t: np.ndarray
+    corner_windows: list[tuple[float, float]]
+
+
+_MEMO: dict[tuple, Any] = {}
+_MEMO_SIZE = 8          # a run's scoring asks for one commanded path over and over (every estimate)
+
+
+def _memo(key: tuple, build):
+    """``build()`` memoised on ``key`` (array contents by digest: same bytes, same result)."""
+    if key in _MEMO:
+        return _MEMO[key]
+    value = build()
+    if len(_MEMO) >= _MEMO_SIZE:
+        _MEMO.pop(next(iter(_MEMO)))
+    _MEMO[key] = value
+    return value
+
+
+def _digest(*arrays: np.ndarray) -> bytes:
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays:
+        h.update(f"{a.shape}{a.dtype.str}".encode())
+        h.update(np.ascontiguousarray(a).data)
+    return h.digest()
+
+
+def _commanded_geometry(cmd: np.ndarray, *, station_spacing_m: float, corner_exclusion_m: float,
+                        min_turn_deg: float, corner_window_m: float) -> _CommandedGeometry:
+    s_cmd = arc_length(cmd)
+    total = s_cmd[-1]
+    corners = find_corners(cmd, min_turn_deg=min_turn_deg, corner_window_m=corner_window_m)
+    stations = np.arange(station_spacing_m / 2, total - station_spacing_m / 2, station_spacing_m)
+    if corners:
+        dist = np.min(np.abs(stations[:, None] - np.array([c.s_m for c in corners])[None, :]), axis=1)
+        stations = stations[dist > corner_exclusion_m]
+    points = _resample(cmd, s_cmd, stations)
+    h = min(station_spacing_m / 2, 2.5e-4)
+    normals = _resample(cmd, s_cmd, stations + h) - _resample(cmd, s_cmd, stations - h)
+    nn = np.linalg.norm(normals, axis=1)
+    good = nn > 1e-12
+    legs = []
+    for c in corners:
+        # the commanded outgoing leg to its middle, from the corner point (an arc stays an arc)
+        near = np.linspace(max(c.s_m - corner_window_m, 0.0), min(c.s_m + corner_window_m, total), 801)
+        s_vertex = near[np.argmin(np.linalg.norm(_resample(cmd, s_cmd, near) - c.point, axis=1))]
+        s_out = np.linspace(s_vertex, min(c.s_m + c.leg_out_m / 2, total),
+                            max(3, int(np.ceil(c.leg_out_m / 2 / 1e-4)) + 1))
+        out_leg = np.vstack([c.point, _resample(cmd, s_cmd, s_out[1:])])
+        n_o = c.d_in - (c.d_in @ c.d_out) * c.d_out
+        if np.linalg.norm(n_o) < 1e-9:  # a reversal: overshoot is along d_in
+            n_o = c.d_in
+        legs.append((out_leg, n_o / np.linalg.norm(n_o)))
+    return _CommandedGeometry(s=s_cmd, total=total, corners=corners, stations=stations[good], points=points[good],
+                              normals=normals[good] / nn[good, None], legs=legs)
+
+
+def _repetition_timing(geo: _CommandedGeometry, ct: np.ndarray, cx: np.ndarray) -> _RepetitionTiming:
+    s_j = arc_length(cx)
+    total = geo.total
+    t_st = _time_at_arc(ct, s_j, geo.stations * (s_j[-1] / total) if total > 0 else geo.stations)
+    scale = s_j[-1] / total if total > 0 else 1.0
+    windows = [(_time_at_arc(ct, s_j, np.array([(c.s_m - c.leg_in_m / 2) * scale]))[0],
+                _last_time(ct, s_j, np.array([(c.s_m + c.leg_out_m / 2) * scale]))[0]) for c in geo.corners]
+    return _RepetitionTiming(station_t=t_st, corner_windows=windows)
+
+
 def path_characteristics(cmd_t_s: np.ndarray, cmd_xyz: np.ndarray,
                          attained: Sequence[tuple[np.ndarray, np.ndarray]], *,
                          commands: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
@@ -295,27 +411,24 @@ def path_characteristics(cmd_t_s: np.ndarray, cmd_xyz: np.ndarray,
     cmds = [(np.asarray(a, float), np.asarray(b, float)) for a, b in commands] if commands else [(cmd_t, cmd)] * n
     if len(cmds) != n:
         raise ValueError("commands must have one entry per attained repetition")
-    s_cmd = arc_length(cmd)
-    total = s_cmd[-1]
-    corners = find_corners(cmd, min_turn_deg=min_turn_deg, corner_window_m=corner_window_m)
+    shape = (station_spacing_m, corner_exclusion_m, min_turn_deg, corner_window_m)
+    cmd_key = _digest(cmd)
+    geo = _memo(("geometry", cmd_key, shape), lambda: _commanded_geometry(
+        cmd, station_spacing_m=station_spacing_m, corner_exclusion_m=corner_exclusion_m,
+        min_turn_deg=min_turn_deg, corner_window_m=corner_window_m))
+
+    def timing(ct: np.ndarray, cx: np.ndarray) -> _RepetitionTiming:
+        return _memo(("timing", cmd_key, shape, _digest(ct, cx)), lambda: _repetition_timing(geo, ct, cx))
+
+    corners, total = geo.corners, geo.total
+    points, normals, stations = geo.points, geo.normals, geo.stations
 
     # --- AT / RT in normal planes ---------------------------------------------------
-    stations = np.arange(station_spacing_m / 2, total - station_spacing_m / 2, station_spacing_m)
-    if corners:
-        dist = np.min(np.abs(stations[:, None] - np.array([c.s_m for c in corners])[None, :]), axis=1)
-        stations = stations[dist > corner_exclusion_m]
-    points = _resample(cmd, s_cmd, stations)
-    h = min(station_spacing_m / 2, 2.5e-4)
-    normals = _resample(cmd, s_cmd, stations + h) - _resample(cmd, s_cmd, stations - h)
-    nn = np.linalg.norm(normals, axis=1)
-    good = nn > 1e-12
-    points, normals, stations = points[good], normals[good] / nn[good, None], stations[good]
     attained_pts = np.full((len(stations), n, 3), np.nan)
     for j, ((t, x), (ct, cx)) in enumerate(zip(reps, cmds)):
         if len(t) < 2:
             continue
-        s_j = arc_length(cx)
-        t_st = _time_at_arc(ct, s_j, stations * (s_j[-1] / total) if total > 0 else stations)
+        t_st = timing(ct, cx).station_t
         for i in range(len(stations)):
             p = _crossing(t, x, points[i], normals[i], t_st[i], crossing_window_s, capture_m)
             if p is not None:
@@ -332,21 +445,12 @@ def path_characteristics(cmd_t_s: np.ndarray, cmd_xyz: np.ndarray,
 
     # --- corners: CR, CO -----------------------------------------------------------
     corner_docs = []
-    for c in corners:
+    for ci, (c, (out_leg, n_o)) in enumerate(zip(corners, geo.legs)):
         crs, cos = [], []
-        # the commanded outgoing leg to its middle, from the corner point (an arc stays an arc)
-        near = np.linspace(max(c.s_m - corner_window_m, 0.0), min(c.s_m + corner_window_m, total), 801)
-        s_vertex = near[np.argmin(np.linalg.norm(_resample(cmd, s_cmd, near) - c.point, axis=1))]
-        s_out = np.linspace(s_vertex, min(c.s_m + c.leg_out_m / 2, total),
-                            max(3, int(np.ceil(c.leg_out_m / 2 / 1e-4)) + 1))
-        out_leg = np.vstack([c.point, _resample(cmd, s_cmd, s_out[1:])])
         for (t, x), (ct, cx) in zip(reps, cmds):
             if len(t) < 2:
                 continue
-            s_j = arc_length(cx)
-            scale = s_j[-1] / total if total > 0 else 1.0
-            t0 = _time_at_arc(ct, s_j, np.array([(c.s_m - c.leg_in_m / 2) * scale]))[0]
-            t1 = _last_time(ct, s_j, np.array([(c.s_m + c.leg_out_m / 2) * scale]))[0]
+            t0, t1 = timing(ct, cx).corner_windows[ci]
             sel = (t >= t0) & (t <= t1)
             if sel.sum() < 2:
                 continue
@@ -354,10 +458,6 @@ def path_characteristics(cmd_t_s: np.ndarray, cmd_xyz: np.ndarray,
             d = np.linalg.norm(xs - c.point, axis=1)
             k = int(np.argmin(d))
             crs.append(float(d[k]))
-            n_o = c.d_in - (c.d_in @ c.d_out) * c.d_out
-            if np.linalg.norm(n_o) < 1e-9:  # a reversal: overshoot is along d_in
-                n_o = c.d_in
-            n_o = n_o / np.linalg.norm(n_o)
             past = ((xs - c.point) @ c.d_in >= 0) | (ts >= ts[k])
             cos.append(float(max(0.0, np.max(_outward_deviation(xs[past], out_leg, n_o))))
                        if past.any() else 0.0)

@@ -165,3 +165,47 @@ def test_path_accuracy_is_the_worst_station_not_the_mean():
     res = path_characteristics(t, x, [(t, x + bump[:, None] * [0.0, 0.0, 1.0])], v_command_m_s=0.05)
     assert res.AT_m == pytest.approx(100e-6, rel=0.02)
     assert res.n_stations > 50
+
+
+def test_outward_deviation_is_the_nearest_foot_of_the_whole_polyline():
+    # An arc sampled every 0.1 mm (as the outgoing legs are), with a repeated vertex, and points
+    # scattered around it: each point's deviation from its nearest foot, found here by
+    # projecting it on every segment in turn.
+    from fusionctl.core.iso9283 import _outward_deviation
+
+    rng = np.random.default_rng(7)
+    phi = np.linspace(0.0, 0.6, 300)
+    path = np.c_[0.05 * np.cos(phi), 0.05 * np.sin(phi), 1e-3 * phi]
+    path = np.insert(path, 40, path[40], axis=0)            # a zero-length segment
+    x = path[rng.integers(0, len(path), 700)] + rng.normal(0.0, 2e-4, (700, 3))
+    n_o = np.array([0.6, 0.8, 0.0])
+    expected = []
+    for p in x:
+        best, best_d = None, np.inf
+        for a, b in zip(path[:-1], path[1:]):
+            seg = b - a
+            if seg @ seg == 0:
+                continue
+            foot = a + np.clip((p - a) @ seg / (seg @ seg), 0.0, 1.0) * seg
+            if np.linalg.norm(p - foot) < best_d:
+                best, best_d = foot, np.linalg.norm(p - foot)
+        expected.append((p - best) @ n_o)
+    np.testing.assert_allclose(_outward_deviation(x, path, n_o), expected, rtol=0, atol=1e-15)
+
+
+def test_repeated_calls_with_one_command_score_like_fresh_ones():
+    # The command's geometry is kept between calls (memoised on its contents): a second
+    # command must not get the first one's, and a repeated one scores as when computed anew.
+    import fusionctl.core.iso9283 as iso
+
+    t, x = polyline(TRIANGLE, 0.05)
+    bigger = TRIANGLE * 1.2
+    t2, x2 = polyline(bigger, 0.05)
+    d = np.array([0.0, 0.0, 80e-6])
+    iso._MEMO.clear()
+    fresh = path_characteristics(t2, x2, [(t2, x2 + d)], v_command_m_s=0.05)
+    first = path_characteristics(t, x, [(t, x + d)], v_command_m_s=0.05)
+    again = path_characteristics(t2, x2, [(t2, x2 + d)], v_command_m_s=0.05)
+    assert again == fresh
+    assert [c["point_m"] for c in first.corners] != [c["point_m"] for c in again.corners]
+    np.testing.assert_allclose([c["point_m"] for c in again.corners], bigger[1:4], atol=1e-9)
