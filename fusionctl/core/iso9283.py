@@ -417,8 +417,13 @@ def path_characteristics(cmd_t_s: np.ndarray, cmd_xyz: np.ndarray,
         cmd, station_spacing_m=station_spacing_m, corner_exclusion_m=corner_exclusion_m,
         min_turn_deg=min_turn_deg, corner_window_m=corner_window_m))
 
+    timings: dict[tuple[int, int], _RepetitionTiming] = {}
+
     def timing(ct: np.ndarray, cx: np.ndarray) -> _RepetitionTiming:
-        return _memo(("timing", cmd_key, shape, _digest(ct, cx)), lambda: _repetition_timing(geo, ct, cx))
+        if (id(ct), id(cx)) not in timings:       # the repetitions share one command unless given theirs
+            timings[id(ct), id(cx)] = _memo(("timing", cmd_key, shape, _digest(ct, cx)),
+                                            lambda: _repetition_timing(geo, ct, cx))
+        return timings[id(ct), id(cx)]
 
     corners, total = geo.corners, geo.total
     points, normals, stations = geo.points, geo.normals, geo.stations

@@ -40,7 +40,7 @@ from fusionctl.io.schemas import column_family
 from fusionctl.robots import load_calibration
 from fusionctl.rundir import RunDir, RunInfo, read_run_toml
 from fusionctl.runinputs import (
-    QD, TARGET_QD, TCP_POSE, Q, TrackedRun, column_array, has_columns, load_calibration_for, load_inputs,
+    NO_CALIBRATION, QD, TARGET_QD, TCP_POSE, Q, TrackedRun, column_array, has_columns, load_calibration_for, load_inputs,
 )
 
 MODES = ("calibration-run", "leave-one-out", "self")
@@ -545,6 +545,16 @@ def resolve_registration(run_dir: Path, inputs: TrackedRun, *, mode: str | None,
     return fit
 
 
+def nominal_inputs(inputs: TrackedRun) -> TrackedRun:
+    """``inputs`` with the nominal model (calibration "none"), its tables shared, not read again;
+    no truth (the nominal registration never uses it). ConfigError when that model cannot be
+    resolved (as ``load_inputs`` raises)."""
+    context = replace(inputs.run, calibration=NO_CALIBRATION)
+    _ = context.model
+    return TrackedRun(run=context, robot=inputs.robot, tracker_t=inputs.tracker_t, tracker_xyz=inputs.tracker_xyz,
+                      tracker_id=inputs.tracker_id)
+
+
 def nominal_registration(run_dir: Path, inputs: TrackedRun,
                          fit: RegistrationFit) -> tuple[RegistrationFit | None, np.ndarray | None]:
     """A second registration independent of any calibration: fitted with FK of the nominal
@@ -559,8 +569,7 @@ def nominal_registration(run_dir: Path, inputs: TrackedRun,
         return None, None
     try:
         alt = _calibration_run_fit(cal_run, "fk", "none", cache_tag="-nominal")
-        nominal = load_inputs(run_dir, calibration="none", truth=False)
-        _, R, valid = source_poses(nominal, "fk").at(inputs.tracker_t)
+        _, R, valid = source_poses(nominal_inputs(inputs), "fk").at(inputs.tracker_t)
     except FusionError as exc:
         print(f"warning: {inputs.name}: no nominal-model registration ({exc})", file=sys.stderr)
         return None, None
