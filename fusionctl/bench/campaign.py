@@ -17,6 +17,10 @@ Figures (seconds, measured in this run, in a temporary folder):
                          process_start_s: baseline, a bare `python -c pass`
   machine_speedup_2proc  baseline: 2 processes over 1 on fixed CPU work, measured around the
                          jobs runs (what --jobs 2 can gain at all on this machine right now)
+  campaign_overhead_first_jobs2   the campaign's own cost in the first run: the parent process's
+                         CPU seconds (planning, stage keys and input hashes, manifests read,
+                         summaries written, scheduling) and the tasks' bookkeeping seconds
+                         around their stage functions, beside the stage seconds summed
   timeline_first_jobs2   the first run's timeline (campaign-summary.json "timeline"): critical
                          path (longest dependency chain of stage seconds) and its stages, work
                          (stage seconds summed), floor = max(critical path, work / 2),
@@ -105,7 +109,7 @@ def timeline_figures(timeline: dict | None) -> dict:
     out = {k: timeline[k] for k in ("wall_s", "work_s", "cpu_s", "critical_path_s", "floor_s",
                                     "critical_path_cpu_s", "floor_cpu_s", "utilisation",
                                     "seconds_with_n_running", "idle_gap_s", "first_stage_start_s",
-                                    "last_stage_end_s", "worker_processes")}
+                                    "last_stage_end_s", "worker_processes", "bookkeeping_s")}
     out["critical_path"] = " -> ".join(f"{nid} {sec:g}" for nid, sec in timeline["critical_path"])
     out["longest_idle_gaps"] = [f"{g['seconds']:g} s from {g['from_s']:g} s before {g['before']}"
                                 for g in timeline["idle_gaps"][:3]]
@@ -137,7 +141,9 @@ def run(quick: bool = False) -> dict:
     pipe = load_pipeline(name).file     # by path, as the CLI does (validation cached in the root)
     with tempfile.TemporaryDirectory(prefix="fusionctl-bench-campaign-") as tmp:
         root = Path(tmp) / name
+        cpu0 = time.process_time()
         first_s, first = _timed(pipe, root, jobs=2)
+        first_parent_cpu_s = time.process_time() - cpu0
         what_if = schedule_what_if(pipe, root, first)
         cpu0 = time.process_time()
         rerun_s, rerun = _timed(pipe, root, jobs=2)
@@ -159,6 +165,10 @@ def run(quick: bool = False) -> dict:
             "failed_stages": len(first.failed),
             "first_run_jobs2_s": round(first_s, 2),
             "timeline_first_jobs2": timeline_figures(first.timeline),
+            "campaign_overhead_first_jobs2": {
+                "parent_cpu_s": round(first_parent_cpu_s, 2),
+                "task_bookkeeping_s": first.timeline["bookkeeping_s"] if first.timeline else None,
+                "stage_seconds_sum (baseline)": round(sum(first.stage_seconds().values()), 1)},
             "schedule_what_if_s (first run's stage seconds, 2 workers)": what_if,
             "stage_seconds_first_jobs2": first.stage_seconds(),
             "stage_share_percent_first_jobs2": _shares(first.stage_seconds()),

@@ -61,6 +61,7 @@ class NodeState:
     ended_at: float | None = None
     cpu_s: float = 0.0
     worker: int | None = None          # the worker's process id
+    bookkeeping_s: float = 0.0         # of elapsed_s, the task's own manifests and output checks
 
 
 class GraphError(Exception):
@@ -139,6 +140,7 @@ def run_graph(nodes: Iterable[Node], executor: Executor, *, version: str, force:
             node = running.pop(fut)
             res: TaskResult = executor.result(fut, tasks.pop(node.id))
             timing = {"elapsed_s": res.elapsed_s, "cpu_s": res.cpu_s, "worker": res.worker or None,
+                      "bookkeeping_s": res.bookkeeping_s,
                       "started_at": res.started_at or None, "ended_at": res.ended_at or None}
             if res.status == "computed":
                 finish(node, status="computed", result=res.result, **timing)

@@ -75,6 +75,7 @@ class TaskResult:
     started_at: float = 0.0      # wall clock (time.time, s since the epoch) in the worker
     ended_at: float = 0.0
     cpu_s: float = 0.0           # CPU seconds of the worker process (time.process_time) in the stage
+    bookkeeping_s: float = 0.0   # of elapsed_s, what is not the stage function (manifests, output checks)
     worker: int = 0              # the worker's process id (its host's, on Dask)
 
 
@@ -94,7 +95,9 @@ def _execute(task: Task) -> TaskResult:
     # An older manifest must not outlive outputs this run is about to replace.
     cache.remove_manifest(mpath)
     try:
+        t_func = time.perf_counter()
         result = task.func(**task.kwargs)
+        func_s = time.perf_counter() - t_func
         extra = ()
         if isinstance(result, dict) and isinstance(result.get("outputs"), list):
             extra = tuple(result["outputs"])
@@ -106,8 +109,9 @@ def _execute(task: Task) -> TaskResult:
         doc = cache.write_manifest(mpath, stage=task.stage, key=task.key, version=task.version,
                                    config_hash=task.config_hash, inputs=task.inputs, base=base,
                                    outputs=outputs, result=_jsonable(result))
-        return TaskResult(task.id, "computed", time.perf_counter() - t0, result=doc["result"],
-                          outputs=doc["outputs"], cpu_s=time.process_time() - cpu0)
+        elapsed = time.perf_counter() - t0
+        return TaskResult(task.id, "computed", elapsed, result=doc["result"], outputs=doc["outputs"],
+                          cpu_s=time.process_time() - cpu0, bookkeeping_s=elapsed - func_s)
     except Exception as exc:  # noqa: BLE001 - contained: reported in the summary, others go on
         for rel in task.remove_on_failure:
             p = base / rel

@@ -8,7 +8,9 @@ From the start/end wall clock each worker records per stage (``tasks.TaskResult`
   both also in CPU seconds (``*_cpu_s``), which stretch less than wall seconds when other
   processes share the cores;
 - **utilisation**: work / (workers x wall), and the seconds during which 0, 1, 2, ... stages ran;
-- **idle gaps**: per worker, the waits between its stages (and before its first), longest first.
+- **idle gaps**: per worker, the waits between its stages (and before its first), longest first;
+- **bookkeeping**: of the work, the seconds the tasks spent around their stage functions
+  (the manifest removed before and written after, the declared outputs checked).
 
 Skipped stages take no time and are not on the timeline; failed ones count as they ran.
 """
@@ -64,6 +66,7 @@ def timeline(nodes: Iterable[_Node], states: Mapping[str, Any], *, workers: int,
     cpu_cp_s, _ = critical_path(nodes, {nid: states[nid].cpu_s for nid in seconds})
     work = sum(e - s for s, e, _, _ in spans)
     cpu = sum(states[nid].cpu_s for _, _, _, nid in spans)
+    bookkeeping = sum(getattr(states[nid], "bookkeeping_s", 0.0) for _, _, _, nid in spans)
     events = sorted([(s, 1) for s, _, _, _ in spans] + [(e, -1) for _, e, _, _ in spans])
     running, at, levels = 0, 0.0, {}
     for t, step in events:
@@ -99,6 +102,7 @@ def timeline(nodes: Iterable[_Node], states: Mapping[str, Any], *, workers: int,
         "last_stage_end_s": round(max(e for _, e, _, _ in spans), 2) if spans else None,
         "idle_gaps": idle[:gaps],
         "idle_gap_s": round(sum(g["seconds"] for g in idle), 2),
+        "bookkeeping_s": round(bookkeeping, 3),
     }
 
 

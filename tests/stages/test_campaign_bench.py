@@ -47,10 +47,11 @@ def test_timeline_figures_name_the_chain_and_the_gaps():
     line = {"wall_s": 10.0, "work_s": 9.0, "cpu_s": 8.0, "critical_path_s": 7.0, "floor_s": 7.0,
             "critical_path_cpu_s": 6.0, "floor_cpu_s": 6.0,
             "utilisation": 0.45, "seconds_with_n_running": {"0": 3.0}, "idle_gap_s": 3.0,
-            "first_stage_start_s": 0.0, "last_stage_end_s": 9.0, "worker_processes": 2,
+            "first_stage_start_s": 0.0, "last_stage_end_s": 9.0, "worker_processes": 2, "bookkeeping_s": 0.5,
             "critical_path": [["r/a", 4.0], ["r/c", 3.0]],
             "idle_gaps": [{"worker": 1, "from_s": 4.0, "seconds": 2.0, "after": "r/a", "before": "r/c"}]}
     out = timeline_figures(line)
     assert out["critical_path"] == "r/a 4 -> r/c 3"
     assert out["longest_idle_gaps"] == ["2 s from 4 s before r/c"]
+    assert out["bookkeeping_s"] == 0.5
     assert timeline_figures(None) == {}

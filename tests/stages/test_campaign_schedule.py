@@ -8,6 +8,7 @@ Expectations are worked out by hand on small graphs (the critical path, the seco
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -166,3 +167,26 @@ def test_the_campaign_command_imports_no_numpy_before_a_stage_runs():
             "print(sorted(m for m in ('numpy', 'polars', 'scipy', 'matplotlib') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=child_env(), check=True)
     assert out.stdout.strip() == "[]"
+
+
+def _sleep_and_write(*, out: str, seconds: float) -> dict:
+    time.sleep(seconds)
+    Path(out).write_text("done\n")
+    return {}
+
+
+def test_bookkeeping_is_the_task_time_outside_its_stage_function(tmp_path):
+    from fusionctl.campaign.tasks import Task, execute
+
+    task = Task(id="r/x", stage="x", base=str(tmp_path), func=_sleep_and_write,
+                kwargs={"out": str(tmp_path / "x.txt"), "seconds": 0.05}, key="k", version="v", config_hash="c",
+                inputs={}, outputs=("x.txt",))
+    res = execute(task)
+    assert res.status == "computed" and (tmp_path / ".fusionctl" / "x.json").is_file()
+    # the function slept 50 ms of the elapsed seconds: the rest (manifest, output check) is bookkeeping
+    assert 0.0 < res.bookkeeping_s <= res.elapsed_s - 0.05
+    # the timeline sums it over the stages that ran (a skipped one has none)
+    nodes = [N("a"), N("b"), N("c")]
+    states = {"a": _state(0, 4, 1), "b": _state(1, 3, 2), "c": NodeState(status="skipped")}
+    states["a"].bookkeeping_s, states["b"].bookkeeping_s = 0.25, 0.125
+    assert timeline(nodes, states, workers=2, started_at=100.0, wall_s=5.0)["bookkeeping_s"] == 0.375
