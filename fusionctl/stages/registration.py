@@ -40,7 +40,8 @@ from fusionctl.io.schemas import column_family
 from fusionctl.robots import load_calibration
 from fusionctl.rundir import RunDir, RunInfo, read_run_toml
 from fusionctl.runinputs import (
-    NO_CALIBRATION, QD, TARGET_QD, TCP_POSE, Q, TrackedRun, column_array, has_columns, load_calibration_for, load_inputs,
+    NO_CALIBRATION, QD, TARGET_QD, TCP_POSE, Q, TrackedRun, calibration_file, column_array, has_columns,
+    load_calibration_for, load_inputs,
 )
 
 MODES = ("calibration-run", "leave-one-out", "self")
@@ -422,7 +423,7 @@ def comparable_runs(run_dir: Path, info: RunInfo) -> tuple[list[tuple[Path, RunI
         if p.resolve() == Path(run_dir).resolve():
             continue
         try:
-            o = read_run_toml(p)
+            o = _run_info(p)
         except FusionError as exc:
             skipped.append(f"{p.name}: unreadable run.toml ({exc})")
             continue
@@ -440,17 +441,54 @@ def comparable_runs(run_dir: Path, info: RunInfo) -> tuple[list[tuple[Path, RunI
     return out, skipped
 
 
+# Every scored run of a campaign asks a worker for the same calibration-run fit and run.toml
+# files: kept in the process while the files they come from keep their (size, mtime, inode).
+_RUN_INFOS: dict[Path, tuple[tuple, RunInfo]] = {}
+_FITS: dict[tuple, RegistrationFit] = {}
+
+
+def _file_state(path: Path) -> tuple | None:
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return str(path.resolve()), st.st_size, st.st_mtime_ns, st.st_ino
+
+
+def _run_info(run_dir: Path) -> RunInfo:
+    """``read_run_toml(run_dir)``, remembered while run.toml is unchanged (errors are not)."""
+    state = _file_state(run_dir / "run.toml")
+    hit = _RUN_INFOS.get(run_dir)
+    if state is not None and hit is not None and hit[0] == state:
+        return hit[1]
+    info = read_run_toml(run_dir)
+    if state is not None:
+        _RUN_INFOS[run_dir] = (state, info)
+    return info
+
+
 def _calibration_run_fit(cal_run: Path, source: str, calibration: str | Path | None,
                          robust: tuple[str, float] | None = None, cache_tag: str = "") -> RegistrationFit:
-    """The calibration run's fit, reused from <cal_run>/evaluation/ when its inputs are unchanged."""
+    """The calibration run's fit, reused from <cal_run>/evaluation/ when its inputs are unchanged
+    (and in this process, without reading them again, while none of their files changed)."""
+    rd = RunDir(cal_run)
+    cache = rd.evaluation / FIT_CACHE.format(source=source + cache_tag)
+    cal_file = calibration_file(_run_info(cal_run), calibration)
+    files = [rd.root / "run.toml", rd.aligned_stream("robot"), rd.aligned_stream("tracker"), cache,
+             *([cal_file] if cal_file is not None else []), *([rd.truth] if source == "truth" else [])]
+    states = tuple(_file_state(f) for f in files)
+    memo = (str(rd.root.resolve()), source, str(calibration), robust, cache_tag, states)
+    if None not in states and memo in _FITS:
+        return _FITS[memo]
     inputs = load_inputs(cal_run, calibration=calibration, truth=source == "truth")
     digest = _inputs_digest(inputs, source if robust is None else f"{source}|{robust[0]}|{robust[1]!r}", None)
-    cache = RunDir(cal_run).evaluation / FIT_CACHE.format(source=source + cache_tag)
     if cache.is_file():
         try:
             doc = json.loads(cache.read_text())
             if doc.get("inputs_sha256") == digest:
-                return RegistrationFit.from_dict(doc, file=cache)
+                fit = RegistrationFit.from_dict(doc, file=cache)
+                _FITS[memo] = fit
+                return fit
         except (json.JSONDecodeError, EvaluationError):
             pass
     fit = fit_registration_runs([cal_run], source=source, mode="calibration-run", calibration=calibration,
