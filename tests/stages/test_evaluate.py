@@ -319,3 +319,23 @@ def test_the_error_is_estimate_minus_reference(campaign, tmp_path):
     for k, axis in enumerate("xyz"):
         assert e["truth"][axis]["mean_m"] == pytest.approx(offset[k], abs=1e-9)
         assert e["axes"][axis]["mean_m"] == pytest.approx(offset[k], abs=3e-6)    # tracker noise / sqrt(n)
+
+
+def test_a_changed_calibration_run_is_fitted_again_in_the_same_process(campaign, tmp_path):
+    # A worker keeps the calibration run's fit between the runs it scores, only while the
+    # calibration run's files are unchanged: a re-ingested tracker stream is fitted anew.
+    root, _ = fresh(campaign, tmp_path)
+
+    def registered(run):
+        evaluate_run(root / run)
+        return np.asarray(json.loads((root / run / "evaluation" / "registration.json").read_text())["T_tracker_base"])
+
+    first = registered("tri1")
+    assert np.array_equal(registered("tri2"), first)
+    f = root / "cal" / "aligned" / "tracker.parquet"
+    tracker, meta = read_table(f)
+    write_table(tracker.with_columns(pl.col("x") + 1e-3), f, metadata=meta)
+    moved = registered("tri3")
+    assert not np.allclose(moved, first, atol=1e-4)
+    refit = fit_registration_runs([root / "cal"], source="rpd", mode="calibration-run")
+    np.testing.assert_allclose(moved, refit.registration.T_tracker_base, atol=1e-9)
