@@ -201,6 +201,9 @@ def _tangent_at_corner(cmd: np.ndarray, s: np.ndarray, sp: float, look: float, s
     return anchor, d / max(np.linalg.norm(d), 1e-15)
 
 
+_WINDOW_POINTS = 16     # points per block of _outward_deviation: consecutive samples, a few mm of path
+
+
 def _outward_deviation(x: np.ndarray, path: np.ndarray, n_o: np.ndarray) -> np.ndarray:
     """Deviation (m) of points ``x`` (K, 3) from the polyline ``path`` (M, 3) along the unit
     vector ``n_o``: (x - foot) . n_o with the foot the nearest point of the path. On a
@@ -227,9 +230,6 @@ def _outward_deviation(x: np.ndarray, path: np.ndarray, n_o: np.ndarray) -> np.n
     for k0 in range(0, len(x), 256):
         out[k0:k0 + 256] = (x[k0:k0 + 256] - foot_all[k0:k0 + 256]) @ n_o
     return out
-
-
-_WINDOW_POINTS = 16     # points per block of _outward_deviation: consecutive samples, a few mm of path
 
 
 def _segment_windows(x: np.ndarray, a: np.ndarray, longest: float) -> tuple[np.ndarray, np.ndarray]:
