@@ -487,6 +487,8 @@ def _calibration_run_fit(cal_run: Path, source: str, calibration: str | Path | N
             doc = json.loads(cache.read_text())
             if doc.get("inputs_sha256") == digest:
                 fit = RegistrationFit.from_dict(doc, file=cache)
+                if len(_FITS) >= 16:           # fits of files since changed
+                    _FITS.clear()
                 _FITS[memo] = fit
                 return fit
         except (json.JSONDecodeError, EvaluationError):
