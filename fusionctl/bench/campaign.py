@@ -34,12 +34,11 @@ Figures (seconds, measured in this run, in a temporary folder):
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
+from fusionctl.bench._measure import child_usage
 from fusionctl.campaign.discover import discover_runs, simulated_runs
 from fusionctl.campaign.pipeline import load_pipeline
 from fusionctl.campaign.plan import CAMPAIGN, node_id, plan_graph
@@ -71,18 +70,6 @@ def machine_speedup(n: int = 6_000_000) -> float:
         list(ex.map(_busy, [n, n]))
         two = time.perf_counter() - t0
     return one / two
-
-
-def _child_seconds(args: list[str]) -> tuple[float, float]:
-    """Wall and CPU seconds (user + system) of ``python ARGS`` in a fresh process."""
-    import resource
-
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t0 = time.perf_counter()
-    subprocess.run([sys.executable, *args], check=False, capture_output=True)
-    wall = time.perf_counter() - t0
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def _timed(pipe, root: Path, **kw) -> tuple[float, object]:
@@ -148,9 +135,9 @@ def run(quick: bool = False) -> dict:
         cpu0 = time.process_time()
         rerun_s, rerun = _timed(pipe, root, jobs=2)
         rerun_cpu_s = time.process_time() - cpu0
-        cli_s, cli_cpu_s = _child_seconds(["-c", "from fusionctl.cli import main; main()", "campaign",
-                                           str(pipe), "--root", str(root), "--json"])
-        start_s, start_cpu_s = _child_seconds(["-c", "pass"])
+        cli_s, _, cli_cpu_s, _ = child_usage("from fusionctl.cli import main; main()",
+                                             ("campaign", str(pipe), "--root", str(root), "--json"))
+        start_s, _, start_cpu_s, _ = child_usage("pass")
         capacity_before = machine_speedup()
         j1_s, j1 = _timed(pipe, root, jobs=1, force=True)
         j2_s, j2 = _timed(pipe, root, jobs=2, force=True)

@@ -20,18 +20,18 @@ seconds per CPU second), the largest TCP difference between the back-ends, a pro
 (microseconds per event of each sensor, loop and floors), the end to end's parts
 (``prepare``, ``merge``, ``loop``, ``result`` each alone, and what their sum leaves), and
 issue #17's goals (``goal_*``), each printed beside the same-run baseline it is judged
-against. All times are CPU times of the process (see ``_best``).
+against. All times are CPU times of the process (see ``fusionctl.bench._measure.best_of``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
+from fusionctl.bench._measure import best_of
 from fusionctl.core.filters import ekf_fast
 from fusionctl.core.filters.ekf import (
     EKFSettings,
@@ -43,7 +43,6 @@ from fusionctl.core.filters.ekf import (
     tcp_from_result,
 )
 from fusionctl.core.kinematics import RobotKinematics
-from fusionctl.core.robot import N_JOINTS
 from fusionctl.plugin import Q_COLUMNS, QD_COLUMNS
 from fusionctl.robots import load_robot, load_tool
 
@@ -86,20 +85,6 @@ def _crop(meas: Measurements, seconds: float) -> Measurements:
 
 
 REPEATS = 7   # calls per timing and round (each 5-50 ms): the least of them is the least disturbed
-
-
-def _best(fn, repeats: int) -> tuple[float, object]:
-    """Least CPU time (s, of the whole process: BLAS threads count) of ``repeats`` calls, and the output.
-
-    CPU time, not wall time: on a shared machine a run longer than the scheduler's time
-    slice is preempted, and its wall time grows with the load, the longer run the more.
-    """
-    best, out = np.inf, None
-    for _ in range(repeats):
-        t = time.process_time()
-        out = fn()
-        best = min(best, time.process_time() - t)
-    return best, out
 
 
 def run(quick: bool = False) -> dict:
@@ -154,8 +139,8 @@ def run(quick: bool = False) -> dict:
     best = dict.fromkeys([*timed, "reference"], np.inf)
     rounds = []
     for _ in range(2 if quick else 3):
-        t = {name: _best(fn, REPEATS)[0] for name, fn in timed.items()}
-        t["reference"], res_ref = _best(lambda: run_ekf(meas, kin, settings, "reference"), 1)
+        t = {name: best_of(fn, REPEATS)[1] for name, fn in timed.items()}
+        _, t["reference"], res_ref = best_of(lambda: run_ekf(meas, kin, settings, "reference"), 1)
         best = {name: min(best[name], t[name]) for name in best}
         rounds.append(t)
     res_fast = timed["fast"]()
@@ -273,10 +258,10 @@ def _profile(meas: Measurements, kin: RobotKinematics, settings: EKFSettings) ->
         ekf_fast.run_fast(pb, kin, s, keep_all=False)
         states = ekf_fast.run_fast(pb, kin, s, keep_all=False).x_robot
         fl = ekf_fast.floor_inputs(pb)
-        t[name] = (_best(lambda pb=pb, s=s: ekf_fast.run_fast(pb, kin, s, keep_all=False), 5)[0],
-                   _best(lambda pb=pb, fl=fl: ekf_fast.floor_pass(pb, joseph=False, inputs=fl), 5)[0],
-                   _best(lambda pb=pb, fl=fl: ekf_fast.floor_pass(pb, joseph=True, inputs=fl), 5)[0],
-                   _best(lambda pb=pb, s=s, x=states: ekf_fast.kinematics_pass(pb, kin, s, x), 5)[0])
+        t[name] = (best_of(lambda pb=pb, s=s: ekf_fast.run_fast(pb, kin, s, keep_all=False), 5)[1],
+                   best_of(lambda pb=pb, fl=fl: ekf_fast.floor_pass(pb, joseph=False, inputs=fl), 5)[1],
+                   best_of(lambda pb=pb, fl=fl: ekf_fast.floor_pass(pb, joseph=True, inputs=fl), 5)[1],
+                   best_of(lambda pb=pb, s=s, x=states: ekf_fast.kinematics_pass(pb, kin, s, x), 5)[1])
         counts[name] = pb.ev_t.size
     out = {}
     for name in variants:

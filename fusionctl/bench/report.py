@@ -41,17 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 
-
-def _best(fn, repeats: int) -> tuple[float, float]:
-    """Best wall-clock and process CPU seconds of ``repeats`` calls (CPU time is what a busy
-    shared machine inflates least)."""
-    wall = cpu = float("inf")
-    for _ in range(repeats):
-        w0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall = min(wall, time.perf_counter() - w0)
-        cpu = min(cpu, time.process_time() - c0)
-    return wall, cpu
+from fusionctl.bench._measure import best_of
 
 
 @contextlib.contextmanager
@@ -93,7 +83,7 @@ def _parts_cpu(run_dir: Path, repeats: int) -> dict:
     from fusionctl.report.model import palette_for
     from fusionctl.report.run_loader import load_run
 
-    _, read = _best(lambda: load_run(run_dir), repeats)
+    _, read, _ = best_of(lambda: load_run(run_dir), repeats)
     data = load_run(run_dir)
     layouts, n_axes = [], []
     pooled = run_figures.pooled_figure
@@ -111,12 +101,12 @@ def _parts_cpu(run_dir: Path, repeats: int) -> dict:
         finally:
             run_figures.pooled_figure = pooled
         with _reuse(False):
-            _, draw_fresh = _best(lambda: run_figures.run_figures(data), repeats)
+            _, draw_fresh, _ = best_of(lambda: run_figures.run_figures(data), repeats)
         with _reuse(True):
             run_figures.run_figures(data)     # the pool filled: what every later run finds
-            _, draw = _best(lambda: run_figures.run_figures(data), repeats)
-            _, rrd = _best(lambda: recording.run_recording(data), repeats)
-            _, html = _best(lambda: render.render_run(data, figs, recording=None), repeats)
+            _, draw, _ = best_of(lambda: run_figures.run_figures(data), repeats)
+            _, rrd, _ = best_of(lambda: recording.run_recording(data), repeats)
+            _, html, _ = best_of(lambda: render.render_run(data, figs, recording=None), repeats)
 
     def empty_figures(make):
         @drawing.report_style
@@ -126,10 +116,10 @@ def _parts_cpu(run_dir: Path, repeats: int) -> dict:
         return draw
 
     with _reuse(False):
-        _, floor = _best(empty_figures(drawing.new_figure), repeats)
+        _, floor, _ = best_of(empty_figures(drawing.new_figure), repeats)
     with _reuse(True):
         empty_figures(pooled)()
-        _, floor_reused = _best(empty_figures(pooled), repeats)
+        _, floor_reused, _ = best_of(empty_figures(pooled), repeats)
     return {"run_read_cpu_s": round(read, 3), "run_figures_cpu_s": round(draw, 3),
             "run_figures_fresh_cpu_s (baseline: no reuse)": round(draw_fresh, 3),
             "run_recording_cpu_s": round(rrd, 3), "run_html_cpu_s": round(html, 3),
@@ -209,7 +199,7 @@ def run(quick: bool = False) -> dict:
         t0 = time.perf_counter()
         report_run(one)                       # includes the imports a fresh `fusionctl report` pays
         first = time.perf_counter() - t0
-        warm, warm_cpu = _best(lambda: report_run(one), repeats)
+        warm, warm_cpu, _ = best_of(lambda: report_run(one), repeats)
         # a batch of runs of the same size, as a campaign's report worker renders them:
         # the first with an empty figure pool, then the warm per-run cost; figures reused,
         # and fresh for every figure (the baseline), in this same run
@@ -226,7 +216,7 @@ def run(quick: bool = False) -> dict:
         paper_first, paper_warm = _batch_cpu(paper, reuse=True)
         paper_sizes = {p.name.removeprefix("paper-"): _report_kb(p) for p in paper}
         paper_profile = _profile_kinds(paper[0])
-        load, _ = _best(lambda: load_run(one), repeats)
+        load, _, _ = best_of(lambda: load_run(one), repeats)
         robot_t = load_run(one).streams[0].t
         run_s = float(robot_t[-1] - robot_t[0])
 
@@ -234,8 +224,8 @@ def run(quick: bool = False) -> dict:
         runs = write_synthetic_campaign(camp, groups=groups, reps=reps, laps=1, seed=10)
         extra = write_synthetic_run(camp / "calibration-100-rep1", path="triangle", feed_mm_s=100.0, seed=99)
         n_runs = len(runs) + 1
-        page, page_cpu = _best(lambda: report_campaign(camp, runs="none"), repeats)
-        read, _ = _best(lambda: load_campaign(camp), repeats)
+        page, page_cpu, _ = best_of(lambda: report_campaign(camp, runs="none"), repeats)
+        read, _, _ = best_of(lambda: load_campaign(camp), repeats)
         import resource
 
         children0 = resource.getrusage(resource.RUSAGE_CHILDREN)
