@@ -71,11 +71,14 @@ class KnotSpline:
             c1[end] = self.last[1]
         return c0, c1
 
-    def __call__(self, xe: np.ndarray) -> np.ndarray:
-        """(len(xe), Q) values; beyond the knots the end polynomials extend (as CubicSpline)."""
+    def __call__(self, xe: np.ndarray, slopes: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """(len(xe), Q) values; beyond the knots the end polynomials extend (as CubicSpline).
+        ``slopes``: also the (len(xe), Q) first derivatives (per unit of x), from the same
+        intervals' coefficients (the values are the same bits either way)."""
         x, y, s = self.x, self.y, self.s
         m = x.size
         out = np.empty((len(xe), y.shape[1]))
+        dout = np.empty((len(xe), y.shape[1])) if slopes else None
         for a in range(0, len(xe), self.BLOCK):
             xb = xe[a:a + self.BLOCK]
             i = _interval_index(x, xb)
@@ -91,13 +94,18 @@ class KnotSpline:
             r = out[a:a + self.BLOCK]
             np.add(0.0, np.take(y, i, axis=0), out=r)
             s0 = np.take(s, i, axis=0)
+            if dout is not None:   # d/dz: c2 + 2 c1 z + 3 c0 z^2
+                d = dout[a:a + self.BLOCK]
+                np.multiply(c1, 2.0 * z, out=d)
+                d += s0
+                d += c0 * (3.0 * z2)
             s0 *= z
             r += s0
             c1 *= z2
             r += c1
             c0 *= z3
             r += c0
-        return out
+        return out if dout is None else (out, dout)
 
 
 def _interval_index(x: np.ndarray, xb: np.ndarray) -> np.ndarray:
@@ -161,34 +169,31 @@ class ClockProblem:
         self.y = s_dev[sel]
         self.epoch = epoch
         self.nuisance = nuisance
-        self._memo: list[tuple] = []     # (key, mask, fixed, residual) of the last residuals, newest first
+        self._memo: list[tuple] = []     # (key, mask, fixed, residual, Jacobian or None), newest first
 
-    def predict(self, offset_s: float, drift_ppm: float, t_dev: np.ndarray | None = None) -> np.ndarray:
-        """(N, C, K) regressors at the mapped device times; [:, :, 0] is the prediction."""
+    def predict(self, offset_s: float, drift_ppm: float, t_dev: np.ndarray | None = None, slopes: bool = False):
+        """(N, C, K) regressors at the mapped device times; [:, :, 0] is the prediction.
+        ``slopes``: also their time derivatives (N, C, K), per s of reference time."""
         t = self.t_dev if t_dev is None else t_dev
-        values = self.spline(t + offset_s + drift_ppm * 1e-6 * (t - self.epoch))
+        mapped = t + offset_s + drift_ppm * 1e-6 * (t - self.epoch)
+        if not slopes:
+            return self._arrange(self.spline(mapped), len(t))
+        values, d = self.spline(mapped, slopes=True)
+        return self._arrange(values, len(t)), self._arrange(d, len(t))
+
+    def _arrange(self, values: np.ndarray, n: int) -> np.ndarray:
         if self.distinct:
-            return values.reshape(len(t), self.channels, self.k)
+            return values.reshape(n, self.channels, self.k)
         # np.take keeps C order (v[:, cols] would not, and the fit's sums then round differently)
         return np.take(values, self.cols, axis=1)
 
     def fit_nuisance(self, pred: np.ndarray, y: np.ndarray):
+        """The nuisance parameters that fit ``y`` best given the regressors ``pred``: (R, t) of
+        ``rigid_fit``, or per channel the coefficients of its K regressors and its bias."""
         if self.nuisance == "rigid":
             T = rigid_fit(pred[:, :, 0], y)
             return T[:3, :3], T[:3, 3]
-        # per channel: y = sum_k coef_k * regressor_k + bias, by least squares
-        coefs = np.zeros((self.channels, self.k + 1))
-        n = len(y)
-        X = np.empty((n, self.k + 1))    # one design matrix for every channel (lstsq copies it)
-        for c in range(self.channels):
-            X[:, :-1] = pred[:, c, :]
-            X[:, -1] = 1.0
-            scale = np.sqrt(np.add.reduce(X * X, axis=0) / n)   # what .mean(axis=0) computes
-            scale[scale == 0] = 1.0
-            X /= scale
-            sol, *_ = np.linalg.lstsq(X, y[:, c], rcond=None)
-            coefs[c] = sol / scale
-        return coefs
+        return np.array([_gain_solve(pred[:, c, :], y[:, c])[0] for c in range(self.channels)])
 
     def apply(self, pred: np.ndarray, params) -> np.ndarray:
         if self.nuisance == "rigid":
@@ -196,46 +201,141 @@ class ClockProblem:
             return pred[:, :, 0] @ R.T + t
         return np.einsum("nck,ck->nc", pred, params[:, :-1]) + params[:, -1]
 
+    def _lookup(self, key, mask, fixed, jacobian: bool):
+        for k, m, f, r, J in self._memo:
+            if k == key and m is mask and f is fixed and (J is not None or not jacobian):
+                return r, J
+        return None
+
     def residual(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None,
                  fixed=None) -> np.ndarray:
         """(N, C) device samples minus the model at (offset_s, drift_ppm), read-only. The last
-        ``MEMO`` results of at most ``MEMO_BYTES`` are kept: the fit asks again for about 6 % of
+        ``MEMO`` results of at most ``MEMO_BYTES`` are kept: the fit asks again for some of
         them (a refinement starts where the last stopped, the covariance at the solution)."""
         key = (float(offset_s).hex(), float(drift_ppm).hex())
-        for k, m, f, r in self._memo:
-            if k == key and m is mask and f is fixed:
-                return r
-        if mask is None:
-            pred, y = self.predict(offset_s, drift_ppm), self.y
-        else:  # the spline only where it is needed (the window checks use a fraction of the samples)
-            pred, y = self.predict(offset_s, drift_ppm, self.t_dev[mask]), self.y[mask]
+        hit = self._lookup(key, mask, fixed, False)
+        if hit is not None:
+            return hit[0]
+        t, y = (self.t_dev, self.y) if mask is None else (self.t_dev[mask], self.y[mask])
+        pred = self.predict(offset_s, drift_ppm, t)  # masked: the spline only where it is needed
         params = fixed if fixed is not None else self.fit_nuisance(pred, y)
         r = y - self.apply(pred, params)
-        r.flags.writeable = False
-        if r.nbytes <= self.MEMO_BYTES:
-            self._memo = [(key, mask, fixed, r), *self._memo[:self.MEMO - 1]]
+        self._keep(key, mask, fixed, r, None)
         return r
 
+    def residual_jacobian(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None,
+                          fixed=None) -> tuple[np.ndarray, np.ndarray]:
+        """``residual`` and its exact Jacobian (N, C, 2) by (offset s, drift ppm), read-only.
 
-# Central-difference steps of the fit's Jacobian: 1 us in the offset, 0.01 ppm in the drift.
-# The residuals are a cubic spline of time with the nuisance refitted at every evaluation,
-# smooth at this scale; scipy's default relative steps (~1e-8 of x) would see the refit's noise.
-JACOBIAN_STEPS = (1e-3, 0.01)        # x units: ms, ppm
+        The regressors' time derivatives are the spline's own; the nuisance refitted at every
+        (offset, drift) (``fixed`` None) enters by variable projection: for the linear gain
+        model the full derivative of the projected residual (Golub-Pereyra), for the rigid one
+        its first-order part (the residual's derivative projected off the rigid motions; the
+        term dropped scales with the residual, and the gradient J^T r is exact either way).
+        """
+        key = (float(offset_s).hex(), float(drift_ppm).hex())
+        hit = self._lookup(key, mask, fixed, True)
+        if hit is not None:
+            return hit
+        t, y = (self.t_dev, self.y) if mask is None else (self.t_dev[mask], self.y[mask])
+        pred, slope = self.predict(offset_s, drift_ppm, t, slopes=True)
+        dt_ddrift = 1e-6 * (t - self.epoch)     # s of mapped time per ppm (per s of offset: 1)
+        params = fixed if fixed is not None else self.fit_nuisance(pred, y)
+        r = y - self.apply(pred, params)
+        J = np.empty((*r.shape, 2))
+        if self.nuisance == "rigid":
+            R = params[0]
+            v = slope[:, :, 0] @ R.T                 # d(model)/dt at fixed (R, t)
+            q = None if fixed is not None else pred[:, :, 0] @ R.T
+            for p, w in enumerate((None, dt_ddrift)):
+                Jp = -v if w is None else v * -w[:, None]
+                if q is not None:
+                    _project_off_rigid(Jp, q)
+                J[..., p] = Jp
+        else:
+            for c in range(self.channels):
+                coef = params[c]
+                h = slope[:, c, :] @ coef[:-1]       # d(model)/dt at fixed coefficients
+                J[:, c, 0] = -h
+                J[:, c, 1] = -h * dt_ddrift
+                if fixed is None:
+                    _, ginv = _gain_solve(pred[:, c, :], y[:, c])
+                    for p, w in enumerate((None, dt_ddrift)):
+                        g = h if w is None else h * w
+                        rw = r[:, c] if w is None else r[:, c] * w
+                        # X^T g - dX^T r, with X = [regressors, 1] and dX = [slopes * dt/dtheta, 0]
+                        v = np.append(pred[:, c, :].T @ g - slope[:, c, :].T @ rw, g.sum())
+                        u = ginv @ v
+                        J[:, c, p] += pred[:, c, :] @ u[:-1] + u[-1]
+        self._keep(key, mask, fixed, r, J)
+        return r, J
+
+    def _keep(self, key, mask, fixed, r: np.ndarray, J: np.ndarray | None) -> None:
+        r.flags.writeable = False
+        if J is not None:
+            J.flags.writeable = False
+        if r.nbytes + (0 if J is None else J.nbytes) <= self.MEMO_BYTES:
+            self._memo = [(key, mask, fixed, r, J), *self._memo[:self.MEMO - 1]]
+
+
+def _gain_solve(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares ``y ~ X b + bias`` by normal equations summed in blocks of
+    ``GRAM_BLOCK`` rows (no copy of the design matrix): (b then bias, (K+1) and the
+    pseudo-inverse of [X, 1]^T [X, 1]). Columns are scaled to unit RMS first and directions
+    whose eigenvalue is below ``GRAM_RCOND`` of the largest dropped (as lstsq's rank cut)."""
+    n, k = X.shape
+    G = np.zeros((k + 1, k + 1))
+    m = np.zeros(k + 1)
+    for a in range(0, n, GRAM_BLOCK):
+        Xb, yb = X[a:a + GRAM_BLOCK], y[a:a + GRAM_BLOCK]
+        G[:k, :k] += Xb.T @ Xb
+        colsum = Xb.sum(axis=0)
+        G[:k, k] += colsum
+        m[:k] += Xb.T @ yb
+        m[k] += yb.sum()
+    G[k, :k] = G[:k, k]
+    G[k, k] = n
+    scale = np.sqrt(np.diag(G) / n)
+    scale[scale == 0] = 1.0
+    Gs = G / np.outer(scale, scale)
+    w, V = np.linalg.eigh(Gs)
+    keep = w > GRAM_RCOND * w[-1]
+    inv_s = (V[:, keep] / w[keep]) @ V[:, keep].T
+    ginv = inv_s / np.outer(scale, scale)
+    return ginv @ m, ginv
+
+
+GRAM_BLOCK = 65536      # rows a block of the normal equations (a few MB of temporaries)
+GRAM_RCOND = 1e-12      # eigenvalue cut of the scaled normal matrix (singular values below 1e-6)
+
+
+def _project_off_rigid(v: np.ndarray, q: np.ndarray) -> None:
+    """Remove from the (N, 3) field ``v``, in place, its least-squares part along the rigid
+    motions of the points ``q`` (translations, and rotations w x (q - mean q))."""
+    qc = q - q.mean(axis=0)
+    S = qc.T @ qc
+    M = np.trace(S) * np.eye(3) - S     # <w_j x qc, w_k x qc>
+    a_rot = np.linalg.lstsq(M, np.cross(qc, v).sum(axis=0), rcond=None)[0]
+    v -= v.mean(axis=0)
+    v -= np.cross(a_rot, qc)
+
+
 TOLERANCE = 1e-8                      # least_squares' xtol, ftol and gtol: far below the fit's sigma (1e-12: 1.3x the CPU, mapping errors vs the true clocks within 0.5 us; docs/timing.md)
 
 
-def _least_squares(fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """argmin |fun(x)|^2 within [lo, hi] (scipy's trust-region reflective method), with the
-    Jacobian by central differences of ``JACOBIAN_STEPS``."""
-    steps = np.asarray(JACOBIAN_STEPS[:x0.size])
+def _least_squares(fun_jac, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """argmin |r(x)|^2 within [lo, hi] (scipy's trust-region reflective method); ``fun_jac(x)``
+    gives (r, dr/dx), both from one evaluation: scipy asks for the Jacobian where it last
+    evaluated the residuals."""
+    last: dict = {}
 
-    def jac(x: np.ndarray) -> np.ndarray:
-        cols = []
-        for j in range(x.size):
-            e = np.zeros(x.size)
-            e[j] = steps[j]
-            cols.append((fun(x + e) - fun(x - e)) / (2.0 * steps[j]))
-        return np.column_stack(cols)
+    def fun(x: np.ndarray) -> np.ndarray:
+        r, J = fun_jac(x)
+        last.update(x=x.copy(), J=J)
+        return r
+
+    def jac(x: np.ndarray, *_) -> np.ndarray:
+        return last["J"] if np.array_equal(last.get("x"), x) else fun_jac(x)[1]
 
     x0 = np.clip(np.asarray(x0, float), lo, hi)
     return least_squares(fun, x0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
@@ -251,14 +351,18 @@ def refine(problem: ClockProblem, offset0: float, drift0: float, *, fit_drift: b
     """
     if fit_drift:
         def fun(x):
-            r = problem.residual(offset0 + x[0] * 1e-3, x[1], mask, fixed).ravel()
-            return np.append(r, prior_weight * x[1]) if prior_weight > 0 else r
+            r, J = problem.residual_jacobian(offset0 + x[0] * 1e-3, x[1], mask, fixed)
+            J = J.reshape(-1, 2) * np.array([1e-3, 1.0])      # x[0] in ms
+            if prior_weight > 0:
+                return np.append(r.ravel(), prior_weight * x[1]), np.vstack([J, [0.0, prior_weight]])
+            return r.ravel(), J
         x = _least_squares(fun, np.array([0.0, drift0]), np.array([-span_ms, -max_drift_ppm]),
                            np.array([span_ms, max_drift_ppm]))
         return np.array([offset0 + x[0] * 1e-3, x[1]])
 
     def fun1(x):
-        return problem.residual(offset0 + x[0] * 1e-3, drift0, mask, fixed).ravel()
+        r, J = problem.residual_jacobian(offset0 + x[0] * 1e-3, drift0, mask, fixed)
+        return r.ravel(), J[..., :1].reshape(-1, 1) * 1e-3
     x = _least_squares(fun1, np.array([0.0]), np.array([-span_ms]), np.array([span_ms]))
     return np.array([offset0 + x[0] * 1e-3, drift0])
 
@@ -291,15 +395,8 @@ def data_covariance(prob: ClockProblem, x: np.ndarray, inl: np.ndarray | None, f
     blocks of the squared scores J_b^T r_b (too small when the errors last longer than a
     block). Neither alone was right on the simulated campaign; the larger was.
     """
-    def fun(o, d):
-        return prob.residual(o, d, inl)
-    r0 = fun(x[0], x[1])
-    steps = [(1e-6, 0.0), (0.0, 0.1)] if fit_drift else [(1e-6, 0.0)]
-    J = np.empty((*r0.shape, len(steps)))  # (N, C, P), central differences filled in place
-    for p, (do, dd) in enumerate(steps):
-        J[..., p] = fun(x[0] + do, x[1] + dd)
-        J[..., p] -= fun(x[0] - do, x[1] - dd)
-        J[..., p] /= 2.0 * (do + dd)
+    r0, J = prob.residual_jacobian(x[0], x[1], inl)
+    J = J if fit_drift else J[..., :1]     # (N, C, P) by (offset s, drift ppm)
     t = prob.t_dev if inl is None else prob.t_dev[inl]
     A = np.einsum("ncp,ncq->pq", J, J)
     Ai = np.linalg.inv(A)
@@ -367,10 +464,8 @@ def window_check(prob: ClockProblem, x: np.ndarray, params, inl: np.ndarray) -> 
             continue
         xw = refine(prob, x[0], x[1], fit_drift=False, max_drift_ppm=1.0, mask=m, fixed=params, span_ms=20.0)
         # 1-sigma of the window offset from the local curvature of the cost
-        step = 1e-5
-        r0 = prob.residual(xw[0], x[1], m, params)
-        r1 = prob.residual(xw[0] + step, x[1], m, params)
-        J = (r1 - r0).ravel() / step
+        r0, J = prob.residual_jacobian(xw[0], x[1], m, params)
+        J = J[..., 0].ravel()
         jj = float(J @ J)
         dof = max(r0.size - 1, 1)
         sigma = math.sqrt(float((r0 * r0).sum()) / dof / jj) if jj > 0 else math.inf
