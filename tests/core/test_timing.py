@@ -530,7 +530,11 @@ def test_knot_spline_equals_scipy_cubic_spline_to_the_bit(coefficient_bytes, mon
         mine = KnotSpline(x, y[:, :3])        # a view whose rows are not contiguous, as the fit's basis
         assert (mine.coefficients is None) == (coefficient_bytes == 0)
         mine.BLOCK = 333                      # several blocks, one ending mid-way
-        np.testing.assert_array_equal(mine(at), CubicSpline(x, y[:, :3], axis=0)(at))
+        ref = CubicSpline(x, y[:, :3], axis=0)
+        np.testing.assert_array_equal(mine(at), ref(at))
+        values, slopes = mine(at, slopes=True)   # the derivative beside the same values
+        np.testing.assert_array_equal(values, ref(at))
+        np.testing.assert_allclose(slopes, ref(at, 1), rtol=1e-9, atol=1e-9 * np.abs(ref(at, 1)).max())
 
 
 def test_problem_shares_spline_columns_and_predicts_as_the_stacked_spline():
@@ -558,6 +562,41 @@ def test_problem_shares_spline_columns_and_predicts_as_the_stacked_spline():
     got = prob.predict(0.01, 30.0)
     np.testing.assert_array_equal(got, expect)
     assert got.flags["C_CONTIGUOUS"]
+
+
+@pytest.mark.parametrize("nuisance", ["gain", "rigid"])
+def test_residual_jacobian_is_the_derivative_of_the_refitted_residual(nuisance):
+    """The fit's analytic Jacobian by (offset s, drift ppm) equals central differences of the
+    residuals with the nuisance refitted at each point (gain: exactly, up to the differences'
+    own error; rigid: its first-order part, off by the residual's size), the gradient J^T r
+    in both, and with the nuisance held the plain derivative."""
+    rng = np.random.default_rng(31)
+    t_ref = np.arange(0.0, 20.0, 0.002)
+    s_ref = np.column_stack([np.interp(t_ref, np.arange(0.0, 20.5, 0.25), rng.normal(size=82)) for _ in range(3)])
+    t_dev = np.arange(0.5, 19.5, 0.01)
+    truth = np.column_stack([np.interp(t_dev + 0.012 + 40e-6 * (t_dev - 10.0), t_ref, s_ref[:, c]) for c in range(3)])
+    if nuisance == "gain":
+        extra = np.stack([s_ref[:, [1, 2, 0]] ** 2, s_ref[:, [2, 0, 1]]], axis=2)
+        y = 2.0 * truth + 0.3
+    else:
+        extra = None
+        R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        y = truth @ R.T + np.array([1.0, -2.0, 0.5])
+    y = y + rng.normal(0.0, 0.01, y.shape)
+    basis, cols = regressor_basis(t_ref, s_ref, np.ones(t_ref.size, bool), extra)
+    prob = ClockProblem(t_ref, basis, cols, t_dev, y, np.ones(t_dev.size, bool), 10.0, nuisance)
+    o, d = 0.0105, 20.0
+    r, J = prob.residual_jacobian(o, d)
+    np.testing.assert_array_equal(r, prob.residual(o, d))
+    rtol = 1e-5 if nuisance == "gain" else 2e-2
+    for p, (ho, hd) in enumerate([(1e-6, 0.0), (0.0, 0.1)]):
+        fd = (prob.residual(o + ho, d + hd) - prob.residual(o - ho, d - hd)) / (2.0 * (ho + hd))
+        assert np.abs(J[..., p] - fd).max() <= rtol * np.abs(fd).max()
+        assert float((J[..., p] * r).sum()) == pytest.approx(float((fd * r).sum()), rel=1e-4, abs=1e-9)
+    held = prob.fit_nuisance(prob.predict(o, d), y)
+    _, Jh = prob.residual_jacobian(o, d, fixed=held)
+    fd = (prob.residual(o + 1e-6, d, None, held) - prob.residual(o - 1e-6, d, None, held)) / 2e-6
+    assert np.abs(Jh[..., 0] - fd).max() <= 1e-5 * np.abs(fd).max()
 
 
 def test_reference_motion_in_blocks_equals_one_block(kin, monkeypatch):
