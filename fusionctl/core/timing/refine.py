@@ -193,7 +193,12 @@ class ClockProblem:
         if self.nuisance == "rigid":
             T = rigid_fit(pred[:, :, 0], y)
             return T[:3, :3], T[:3, 3]
-        return np.array([_gain_solve(pred[:, c, :], y[:, c])[0] for c in range(self.channels)])
+        return self._fit_gain(pred, y)[0]
+
+    def _fit_gain(self, pred: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The gain model's coefficients (C, K+1) and each channel's normal-matrix pseudo-inverse."""
+        fits = [_gain_solve(pred[:, c, :], y[:, c]) for c in range(self.channels)]
+        return np.array([f[0] for f in fits]), [f[1] for f in fits]
 
     def apply(self, pred: np.ndarray, params) -> np.ndarray:
         if self.nuisance == "rigid":
@@ -219,9 +224,7 @@ class ClockProblem:
         t, y = (self.t_dev, self.y) if mask is None else (self.t_dev[mask], self.y[mask])
         pred = self.predict(offset_s, drift_ppm, t)  # masked: the spline only where it is needed
         params = fixed if fixed is not None else self.fit_nuisance(pred, y)
-        r = y - self.apply(pred, params)
-        self._keep(key, mask, fixed, r, None)
-        return r
+        return self._keep(key, mask, fixed, y - self.apply(pred, params), None)[0]
 
     def residual_jacobian(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None,
                           fixed=None) -> tuple[np.ndarray, np.ndarray]:
@@ -240,42 +243,50 @@ class ClockProblem:
         t, y = (self.t_dev, self.y) if mask is None else (self.t_dev[mask], self.y[mask])
         pred, slope = self.predict(offset_s, drift_ppm, t, slopes=True)
         dt_ddrift = 1e-6 * (t - self.epoch)     # s of mapped time per ppm (per s of offset: 1)
-        params = fixed if fixed is not None else self.fit_nuisance(pred, y)
+        ginvs = None
+        if fixed is not None:
+            params = fixed
+        elif self.nuisance == "rigid":
+            params = self.fit_nuisance(pred, y)
+        else:
+            params, ginvs = self._fit_gain(pred, y)
         r = y - self.apply(pred, params)
         J = np.empty((*r.shape, 2))
         if self.nuisance == "rigid":
             R = params[0]
             v = slope[:, :, 0] @ R.T                 # d(model)/dt at fixed (R, t)
-            q = None if fixed is not None else pred[:, :, 0] @ R.T
+            rigid = None if fixed is not None else _RigidMotions(pred[:, :, 0] @ R.T)
             for p, w in enumerate((None, dt_ddrift)):
                 Jp = -v if w is None else v * -w[:, None]
-                if q is not None:
-                    _project_off_rigid(Jp, q)
+                if rigid is not None:
+                    rigid.project_off(Jp)
                 J[..., p] = Jp
-        else:
+            return self._keep(key, mask, fixed, r, J)
+        h = np.einsum("nck,ck->nc", slope, params[:, :-1])   # d(model)/dt at fixed coefficients
+        np.negative(h, out=J[..., 0])
+        np.multiply(J[..., 0], dt_ddrift[:, None], out=J[..., 1])
+        if ginvs is not None:
+            g = np.empty((len(t), 2))             # d(model)/d(offset, drift), then r times dt/d(...)
+            rw = np.empty((len(t), 2))
             for c in range(self.channels):
-                coef = params[c]
-                h = slope[:, c, :] @ coef[:-1]       # d(model)/dt at fixed coefficients
-                J[:, c, 0] = -h
-                J[:, c, 1] = -h * dt_ddrift
-                if fixed is None:
-                    _, ginv = _gain_solve(pred[:, c, :], y[:, c])
-                    for p, w in enumerate((None, dt_ddrift)):
-                        g = h if w is None else h * w
-                        rw = r[:, c] if w is None else r[:, c] * w
-                        # X^T g - dX^T r, with X = [regressors, 1] and dX = [slopes * dt/dtheta, 0]
-                        v = np.append(pred[:, c, :].T @ g - slope[:, c, :].T @ rw, g.sum())
-                        u = ginv @ v
-                        J[:, c, p] += pred[:, c, :] @ u[:-1] + u[-1]
-        self._keep(key, mask, fixed, r, J)
-        return r, J
+                g[:, 0] = h[:, c]
+                np.multiply(h[:, c], dt_ddrift, out=g[:, 1])
+                rw[:, 0] = r[:, c]
+                np.multiply(r[:, c], dt_ddrift, out=rw[:, 1])
+                # X^T g - dX^T r, with X = [regressors, 1] and dX = [slopes * dt/dtheta, 0]
+                v = np.vstack([pred[:, c, :].T @ g - slope[:, c, :].T @ rw, g.sum(axis=0)])
+                u = ginvs[c] @ v
+                J[:, c, :] += pred[:, c, :] @ u[:-1] + u[-1]
+        return self._keep(key, mask, fixed, r, J)
 
-    def _keep(self, key, mask, fixed, r: np.ndarray, J: np.ndarray | None) -> None:
+    def _keep(self, key, mask, fixed, r: np.ndarray, J: np.ndarray | None):
+        """(r, J), read-only, remembered when small."""
         r.flags.writeable = False
         if J is not None:
             J.flags.writeable = False
         if r.nbytes + (0 if J is None else J.nbytes) <= self.MEMO_BYTES:
             self._memo = [(key, mask, fixed, r, J), *self._memo[:self.MEMO - 1]]
+        return r, J
 
 
 def _gain_solve(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -309,15 +320,23 @@ GRAM_BLOCK = 65536      # rows a block of the normal equations (a few MB of temp
 GRAM_RCOND = 1e-12      # eigenvalue cut of the scaled normal matrix (singular values below 1e-6)
 
 
-def _project_off_rigid(v: np.ndarray, q: np.ndarray) -> None:
-    """Remove from the (N, 3) field ``v``, in place, its least-squares part along the rigid
-    motions of the points ``q`` (translations, and rotations w x (q - mean q))."""
-    qc = q - q.mean(axis=0)
-    S = qc.T @ qc
-    M = np.trace(S) * np.eye(3) - S     # <w_j x qc, w_k x qc>
-    a_rot = np.linalg.lstsq(M, np.cross(qc, v).sum(axis=0), rcond=None)[0]
-    v -= v.mean(axis=0)
-    v -= np.cross(a_rot, qc)
+class _RigidMotions:
+    """The rigid motions of the points ``q`` (N, 3): translations and rotations w x (q - mean q)."""
+
+    def __init__(self, q: np.ndarray):
+        self.qc = q - q.mean(axis=0)
+        S = self.qc.T @ self.qc
+        self.M = np.trace(S) * np.eye(3) - S     # <w_j x qc, w_k x qc>
+
+    def project_off(self, v: np.ndarray) -> None:
+        """Remove from the (N, 3) field ``v``, in place, its least-squares part along them."""
+        C = self.qc.T @ v                         # sum of qc x v: the antisymmetric part of C
+        b = np.array([C[1, 2] - C[2, 1], C[2, 0] - C[0, 2], C[0, 1] - C[1, 0]])
+        a = np.linalg.lstsq(self.M, b, rcond=None)[0]
+        cross = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])  # a x
+        shift = self.qc @ cross.T
+        shift += v.mean(axis=0)
+        v -= shift
 
 
 TOLERANCE = 1e-8                      # least_squares' xtol, ftol and gtol: far below the fit's sigma (1e-12: 1.3x the CPU, mapping errors vs the true clocks within 0.5 us; docs/timing.md)
