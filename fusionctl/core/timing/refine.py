@@ -203,7 +203,7 @@ class ClockProblem:
     def apply(self, pred: np.ndarray, params) -> np.ndarray:
         if self.nuisance == "rigid":
             R, t = params
-            return pred[:, :, 0] @ R.T + t
+            return _rows_times(pred[:, :, 0], R) + t
         return np.einsum("nck,ck->nc", pred, params[:, :-1]) + params[:, -1]
 
     def _lookup(self, key, mask, fixed, jacobian: bool):
@@ -254,8 +254,8 @@ class ClockProblem:
         J = np.empty((*r.shape, 2))
         if self.nuisance == "rigid":
             R = params[0]
-            v = slope[:, :, 0] @ R.T                 # d(model)/dt at fixed (R, t)
-            rigid = None if fixed is not None else _RigidMotions(pred[:, :, 0] @ R.T)
+            v = _rows_times(slope[:, :, 0], R)       # d(model)/dt at fixed (R, t)
+            rigid = None if fixed is not None else _RigidMotions(_rows_times(pred[:, :, 0], R))
             for p, w in enumerate((None, dt_ddrift)):
                 Jp = -v if w is None else v * -w[:, None]
                 if rigid is not None:
@@ -276,7 +276,7 @@ class ClockProblem:
                 # X^T g - dX^T r, with X = [regressors, 1] and dX = [slopes * dt/dtheta, 0]
                 v = np.vstack([pred[:, c, :].T @ g - slope[:, c, :].T @ rw, g.sum(axis=0)])
                 u = ginvs[c] @ v
-                J[:, c, :] += pred[:, c, :] @ u[:-1] + u[-1]
+                J[:, c, :] += _rows_times(pred[:, c, :], u[:-1].T) + u[-1]
         return self._keep(key, mask, fixed, r, J)
 
     def _keep(self, key, mask, fixed, r: np.ndarray, J: np.ndarray | None):
@@ -320,6 +320,12 @@ GRAM_BLOCK = 65536      # rows a block of the normal equations (a few MB of temp
 GRAM_RCOND = 1e-12      # eigenvalue cut of the scaled normal matrix (singular values below 1e-6)
 
 
+def _rows_times(a: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``a @ m.T`` for a tall (N, k) ``a`` and a small ``m``, as ``(m @ a.T).T``: BLAS takes
+    20-30x longer for the first form with k of a few (1.8 M x 3 by 3 x 3: 0.6 s, not 0.02)."""
+    return (m @ a.T).T
+
+
 class _RigidMotions:
     """The rigid motions of the points ``q`` (N, 3): translations and rotations w x (q - mean q)."""
 
@@ -334,7 +340,7 @@ class _RigidMotions:
         b = np.array([C[1, 2] - C[2, 1], C[2, 0] - C[0, 2], C[0, 1] - C[1, 0]])
         a = np.linalg.lstsq(self.M, b, rcond=None)[0]
         cross = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])  # a x
-        shift = self.qc @ cross.T
+        shift = _rows_times(self.qc, cross)
         shift += v.mean(axis=0)
         v -= shift
 
