@@ -250,7 +250,8 @@ class ClockProblem:
             params = self.fit_nuisance(pred, y)
         else:
             params, ginvs = self._fit_gain(pred, y)
-        r = y - self.apply(pred, params)
+        r = self.apply(pred, params)
+        np.subtract(y, r, out=r)                 # y - model, in the model's array
         J = np.empty((*r.shape, 2))
         if self.nuisance == "rigid":
             R = params[0]
@@ -262,15 +263,15 @@ class ClockProblem:
                     rigid.project_off(Jp)
                 J[..., p] = Jp
             return self._keep(key, mask, fixed, r, J)
-        h = np.einsum("nck,ck->nc", slope, params[:, :-1])   # d(model)/dt at fixed coefficients
-        np.negative(h, out=J[..., 0])
+        # -d(model)/dt at fixed coefficients (negated coefficients: the same bits, negated)
+        np.einsum("nck,ck->nc", slope, -params[:, :-1], out=J[..., 0])
         np.multiply(J[..., 0], dt_ddrift[:, None], out=J[..., 1])
         if ginvs is not None:
             g = np.empty((len(t), 2))             # d(model)/d(offset, drift), then r times dt/d(...)
             rw = np.empty((len(t), 2))
             for c in range(self.channels):
-                g[:, 0] = h[:, c]
-                np.multiply(h[:, c], dt_ddrift, out=g[:, 1])
+                np.negative(J[:, c, 0], out=g[:, 0])
+                np.multiply(g[:, 0], dt_ddrift, out=g[:, 1])
                 rw[:, 0] = r[:, c]
                 np.multiply(r[:, c], dt_ddrift, out=rw[:, 1])
                 # X^T g - dX^T r, with X = [regressors, 1] and dX = [slopes * dt/dtheta, 0]
