@@ -30,7 +30,10 @@ Figures (measured in this run, on files generated in a temporary folder):
                                   that folder once and reused by later runs (reported as reused;
                                   the same seed, so the same bytes), else in the temporary folder;
                                   one_hour_steps_wall_cpu_s: wall and CPU s of each step that
-                                  ingest_run announces (where the time goes)
+                                  ingest_run announces (where the time goes);
+                                  one_hour_profile_cpu_s: its CPU s by ONE_HOUR_PROFILE_POINTS
+                                  (PROFILE_POINTS and the fit's spline, nuisance fits, residual
+                                  and Jacobian assembly, autocorrelation; each exclusive)
 """
 
 from __future__ import annotations
@@ -280,15 +283,20 @@ def one_hour(tmp: Path) -> dict:
     rtde_file = run / "raw" / "rtde.csv"
     wall, rss, cpu, out = _child_usage(
         "import json, time; from fusionctl.stages.ingest import ingest_run\n"
+        "from fusionctl.bench.ingest import ONE_HOUR_PROFILE_POINTS, _CpuProfile\n"
+        "prof = _CpuProfile()\n"
         "steps, last = [], [None, time.perf_counter(), time.process_time()]\n"
         "def note(ev):\n"
         "    if ev.kind == 'note':\n"
         "        if last[0] is not None:\n"
         "            steps.append([last[0], time.perf_counter() - last[1], time.process_time() - last[2]])\n"
         "        last[:] = [ev.message, time.perf_counter(), time.process_time()]\n"
-        f"r = ingest_run({str(run)!r}, progress=note)\n"
+        "c0 = time.process_time()\n"
+        "with prof.patched(ONE_HOUR_PROFILE_POINTS):\n"
+        f"    r = ingest_run({str(run)!r}, progress=note)\n"
         "steps.append([last[0], time.perf_counter() - last[1], time.process_time() - last[2]])\n"
-        "print(json.dumps({'steps': steps, 'offsets': {k: {'offset_s': v.get('offset_s')} "
+        "prof.cpu['other (plan, hashing, locks, metadata)'] = time.process_time() - c0 - sum(prof.cpu.values())\n"
+        "print(json.dumps({'steps': steps, 'profile': prof.cpu, 'offsets': {k: {'offset_s': v.get('offset_s')} "
         "for k, v in r.timing['streams'].items()}}))")
     # the baseline, best of two (one read of 3 GB on a shared machine can take twice its time)
     bare = [_child_usage(f"import polars as pl; pl.read_csv({str(rtde_file)!r}, separator=' ')") for _ in range(2)]
@@ -306,6 +314,9 @@ def one_hour(tmp: Path) -> dict:
             "one_hour_goal_vs_bare_read": GOAL_ONE_HOUR_RATIO, "one_hour_target_rss_mb": GOAL_ONE_HOUR_RSS_MB,
             # wall and CPU s of each step ingest_run announces (the last one: the clock fit and aligned/)
             "one_hour_steps_wall_cpu_s": {m: [round(w, 1), round(c, 1)] for m, w, c in child["steps"]},
+            # CPU s by ONE_HOUR_PROFILE_POINTS category (exclusive): where the floor is
+            "one_hour_profile_cpu_s": {k: round(v, 1) for k, v in sorted(child["profile"].items(),
+                                                                        key=lambda kv: -kv[1])},
             "one_hour_offset_error_ms": {k: (None if offsets[k]["offset_s"] is None else
                                              round(1e3 * (offsets[k]["offset_s"] - CLOCK_OFFSETS_S[k]), 3))
                                          for k in CLOCK_OFFSETS_S if k in offsets}}
@@ -339,6 +350,18 @@ PROFILE_POINTS = (
     ("aligned/: Parquet writes", "fusionctl.stages.ingest", "write_table"),
     ("aligned/: Parquet writes", "fusionctl.stages.ingest", "_write_aligned_robot"),
     ("views: resampled views", "fusionctl.stages.ingest", "write_aligned_view"),
+)
+
+# the one-hour profile: PROFILE_POINTS and, inside the clock fit, what one residual evaluation costs
+ONE_HOUR_PROFILE_POINTS = PROFILE_POINTS + (
+    ("clock fit: spline values and slopes at the mapped times", "fusionctl.core.timing.refine", "KnotSpline.__call__"),
+    ("clock fit: nuisance fits (normal equations, rigid_fit)", "fusionctl.core.timing.refine",
+     "ClockProblem.fit_nuisance"),
+    ("clock fit: nuisance fits (normal equations, rigid_fit)", "fusionctl.core.timing.refine", "ClockProblem._fit_gain"),
+    ("clock fit: residuals and Jacobian assembled", "fusionctl.core.timing.refine", "ClockProblem.residual"),
+    ("clock fit: residuals and Jacobian assembled", "fusionctl.core.timing.refine",
+     "ClockProblem.residual_jacobian"),
+    ("clock fit: residuals' autocorrelation (FFT)", "fusionctl.core.timing.refine", "noise_scale"),
 )
 
 
@@ -400,7 +423,7 @@ class _CpuProfile:
                     self.stack[-1][1] += spent
         return timed
 
-    def patched(self):
+    def patched(self, points: tuple[tuple[str, str, str], ...] | None = None):
         import contextlib
         import importlib
 
@@ -408,7 +431,7 @@ class _CpuProfile:
         def ctx():
             undo = []
             try:
-                for category, module, attr in PROFILE_POINTS:
+                for category, module, attr in PROFILE_POINTS if points is None else points:
                     owner = importlib.import_module(module)
                     *path, name = attr.split(".")
                     for part in path:
