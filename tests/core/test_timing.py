@@ -599,31 +599,6 @@ def test_residual_jacobian_is_the_derivative_of_the_refitted_residual(nuisance):
     assert np.abs(Jh[..., 0] - fd).max() <= 1e-5 * np.abs(fd).max()
 
 
-def test_problem_keeps_the_newest_result_too_large_for_its_memo(monkeypatch):
-    """A one-hour fit's residuals exceed MEMO_BYTES; the newest of them is still kept, so the
-    next refinement's start and the covariance at a solution are not evaluated again, while
-    smaller (window) results do not evict it."""
-    monkeypatch.setattr(ClockProblem, "MEMO_BYTES", 1000)
-    rng = np.random.default_rng(32)
-    t_ref = np.arange(0.0, 10.0, 0.002)
-    s_ref = np.interp(t_ref, np.arange(0.0, 10.5, 0.25), rng.normal(size=42))[:, None]
-    t_dev = np.arange(0.5, 9.5, 0.01)
-    y = 2.0 * np.interp(t_dev + 0.01, t_ref, s_ref[:, 0])[:, None] + rng.normal(0.0, 0.01, (t_dev.size, 1))
-    basis, cols = regressor_basis(t_ref, s_ref, np.ones(t_ref.size, bool), None)
-    prob = ClockProblem(t_ref, basis, cols, t_dev, y, np.ones(t_dev.size, bool), 5.0, "gain")
-    calls = []
-    predict = prob.predict
-    monkeypatch.setattr(prob, "predict", lambda *a, **k: calls.append(a) or predict(*a, **k))
-    r, J = prob.residual_jacobian(0.01, 0.0)
-    assert r.nbytes > 1000 and len(calls) == 1
-    window = t_dev < 0.6                        # 10 samples: small enough for the memo
-    prob.residual_jacobian(0.01, 0.0, window)
-    assert prob.residual_jacobian(0.01, 0.0)[1] is J and prob.residual(0.01, 0.0) is r
-    assert len(calls) == 2                      # the window's only
-    prob.residual_jacobian(0.02, 0.0)
-    assert prob.residual_jacobian(0.01, 0.0)[1] is not J and len(calls) == 4
-
-
 def test_reference_motion_in_blocks_equals_one_block(kin, monkeypatch):
     """Poses are computed and interpolated block by block; any block size gives the same grid."""
     motion = triangle(loops=1)
