@@ -158,7 +158,7 @@ class ClockProblem:
     """
 
     MEMO = 8
-    MEMO_BYTES = 8 << 20     # a one-hour log's residuals (28 MB) are not kept, but for the newest
+    MEMO_BYTES = 8 << 20     # a one-hour log's residuals (28 MB) are not kept
 
     def __init__(self, t_ref, basis, cols, t_dev, s_dev, sel, epoch, nuisance):
         self.channels, self.k = cols.shape
@@ -170,7 +170,6 @@ class ClockProblem:
         self.epoch = epoch
         self.nuisance = nuisance
         self._memo: list[tuple] = []     # (key, mask, fixed, residual, Jacobian or None), newest first
-        self._newest: tuple | None = None  # the newest larger one (saves a one-hour fit ~4 a device)
 
     def predict(self, offset_s: float, drift_ppm: float, t_dev: np.ndarray | None = None, slopes: bool = False):
         """(N, C, K) regressors at the mapped device times; [:, :, 0] is the prediction.
@@ -208,7 +207,7 @@ class ClockProblem:
         return np.einsum("nck,ck->nc", pred, params[:, :-1]) + params[:, -1]
 
     def _lookup(self, key, mask, fixed, jacobian: bool):
-        for k, m, f, r, J in ([self._newest] if self._newest else []) + self._memo:
+        for k, m, f, r, J in self._memo:
             if k == key and m is mask and f is fixed and (J is not None or not jacobian):
                 return r, J
         return None
@@ -216,9 +215,8 @@ class ClockProblem:
     def residual(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None,
                  fixed=None) -> np.ndarray:
         """(N, C) device samples minus the model at (offset_s, drift_ppm), read-only. The last
-        ``MEMO`` results of at most ``MEMO_BYTES`` are kept, and the newest larger one: the fit
-        asks again for some of them (a refinement starts where the last stopped, the
-        covariance and the outlier pass at a solution)."""
+        ``MEMO`` results of at most ``MEMO_BYTES`` are kept: the fit asks again for some of
+        them (a refinement starts where the last stopped, the covariance at the solution)."""
         key = (float(offset_s).hex(), float(drift_ppm).hex())
         hit = self._lookup(key, mask, fixed, False)
         if hit is not None:
@@ -289,8 +287,6 @@ class ClockProblem:
             J.flags.writeable = False
         if r.nbytes + (0 if J is None else J.nbytes) <= self.MEMO_BYTES:
             self._memo = [(key, mask, fixed, r, J), *self._memo[:self.MEMO - 1]]
-        else:
-            self._newest = (key, mask, fixed, r, J)
         return r, J
 
 
