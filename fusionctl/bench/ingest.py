@@ -40,8 +40,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -49,6 +47,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from fusionctl.bench._measure import best_of, child_usage
 from fusionctl.io import rtde
 
 RTDE_RATE_HZ, IMU_RATE_HZ, DAQ_RATE_HZ, TRACKER_RATE_HZ = 500.0, 100.0, 490.0, 490.0
@@ -193,15 +192,6 @@ def write_recording(root: Path, duration_s: float, *, chunk_rows: int = 100_000,
     return root
 
 
-def _best(fn, repeat: int) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
 def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
     """Bare polars.read_csv vs fusionctl's RTDE ingest of the same file, interleaved. The
     ingest hashes the file beside the parsing, as ``ingest_run`` does."""
@@ -233,8 +223,8 @@ def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
     cpu: dict[str, list[float]] = {k: [] for k in steps}
     bare_s = ours_s = float("inf")
     for _ in range(repeat):
-        bare_s = min(bare_s, _best(bare, 1))
-        ours_s = min(ours_s, _best(ours, 1))
+        bare_s = min(bare_s, best_of(bare, 1)[0])
+        ours_s = min(ours_s, best_of(ours, 1)[0])
         for k, fn in steps.items():
             c0 = time.process_time()
             fn()
@@ -246,25 +236,6 @@ def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
             "ratio": round(bare_s / ours_s, 3), "target_ratio": GOAL_THROUGHPUT_RATIO,
             # where the ingest's CPU goes (medians): parse + Parquet encoding is the floor above the bare read
             "rtde_cpu_s": {k: round(statistics.median(v), 3) for k, v in cpu.items()}}
-
-
-def _child(code: str) -> tuple[float, float, str]:
-    """Run ``code`` in a fresh interpreter: (wall s, peak RSS MB, stdout)."""
-    wall, rss, _, out = _child_usage(code)
-    return wall, rss, out
-
-
-def _child_usage(code: str) -> tuple[float, float, float, str]:
-    """Run ``code`` in a fresh interpreter: (wall s, peak RSS MB, CPU s (user + system), stdout)."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    out, err = proc.stdout.read(), proc.stderr.read()
-    _, status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode:
-        raise RuntimeError(f"benchmark child failed: {err.decode()[-2000:]}")
-    return (time.perf_counter() - t0, usage.ru_maxrss / 1024.0, usage.ru_utime + usage.ru_stime,
-            out.decode())
 
 
 REUSE_ENV = "FUSIONCTL_BENCH_ONE_HOUR_DIR"
@@ -281,7 +252,7 @@ def one_hour(tmp: Path) -> dict:
         write_recording(run, 3600.0)
     gen_s = None if reused else round(time.perf_counter() - t0, 1)
     rtde_file = run / "raw" / "rtde.csv"
-    wall, rss, cpu, out = _child_usage(
+    wall, rss, cpu, out = child_usage(
         "import json, time; from fusionctl.stages.ingest import ingest_run\n"
         "from fusionctl.bench.ingest import ONE_HOUR_PROFILE_POINTS, _CpuProfile\n"
         "prof = _CpuProfile()\n"
@@ -299,7 +270,7 @@ def one_hour(tmp: Path) -> dict:
         "print(json.dumps({'steps': steps, 'profile': prof.cpu, 'offsets': {k: {'offset_s': v.get('offset_s')} "
         "for k, v in r.timing['streams'].items()}}))")
     # the baseline, best of two (one read of 3 GB on a shared machine can take twice its time)
-    bare = [_child_usage(f"import polars as pl; pl.read_csv({str(rtde_file)!r}, separator=' ')") for _ in range(2)]
+    bare = [child_usage(f"import polars as pl; pl.read_csv({str(rtde_file)!r}, separator=' ')") for _ in range(2)]
     base_wall, base_rss, base_cpu = min(b[0] for b in bare), max(b[1] for b in bare), min(b[2] for b in bare)
     child = json.loads(out.strip().splitlines()[-1])
     offsets = child["offsets"]
@@ -368,11 +339,11 @@ ONE_HOUR_PROFILE_POINTS = PROFILE_POINTS + (
 def simulate_bench_run(dest: Path) -> Path:
     """``SIM_RUN`` of ``SIM_PIPELINE`` simulated into ``dest`` by a child process (the simulator's
     numba start-up stays out of the process that measures the ingest)."""
-    _child("from pathlib import Path\n"
-           "from fusionctl.sim import load_simulate_spec, select_runs, simulate_run\n"
-           "from fusionctl.sim.campaign import campaign_world\n"
-           f"spec = load_simulate_spec({str(SIM_PIPELINE)!r})\n"
-           f"simulate_run(spec, campaign_world(spec), select_runs(spec, {SIM_RUN!r})[0], Path({str(dest)!r}))")
+    child_usage("from pathlib import Path\n"
+                "from fusionctl.sim import load_simulate_spec, select_runs, simulate_run\n"
+                "from fusionctl.sim.campaign import campaign_world\n"
+                f"spec = load_simulate_spec({str(SIM_PIPELINE)!r})\n"
+                f"simulate_run(spec, campaign_world(spec), select_runs(spec, {SIM_RUN!r})[0], Path({str(dest)!r}))")
     return dest
 
 
@@ -480,7 +451,7 @@ def simulated_ingest(tmp: Path, repeat: int) -> dict:
         _fresh_copy(run, work)
         no_views.append(cpu(lambda: ingest_run(work, rates=())))
     med = {k: statistics.median(v) * per6 for k, v in (("bare", bare), ("views", views), ("no_views", no_views))}
-    _, _, out = _child(
+    _, _, _, out = child_usage(
         "import time, json\nc0 = time.process_time()\nfrom fusionctl.stages.ingest import ingest_run\n"
         f"c1 = time.process_time()\ningest_run({str(_fresh_copy(run, work))!r}, rates={VIEW_RATES_HZ!r})\n"
         "print(json.dumps([c1 - c0, time.process_time() - c1]))")

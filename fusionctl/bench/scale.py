@@ -24,7 +24,8 @@ import math
 import tempfile
 from pathlib import Path
 
-from fusionctl.bench.ingest import _child, write_recording
+from fusionctl.bench._measure import child_usage
+from fusionctl.bench.ingest import write_recording
 
 PIPELINE = """name = "scale"
 description = "bench scale: triangle at 150 mm/s, {reps} repetition(s)"
@@ -93,7 +94,7 @@ def campaign_scale(tmp: Path, factors: tuple[int, ...], fusion: bool = True) -> 
         pipe = tmp / f"scale{k}.toml"
         pipe.write_text(PIPELINE.format(reps=k, more=FUSION_ESTIMATORS if fusion else ""), encoding="utf-8")
         # wait4's peak RSS is the largest of the campaign process and its reaped workers
-        _, tree_rss, text = _child(_CAMPAIGN_CHILD.format(pipe=str(pipe), root=str(tmp / f"campaign{k}")))
+        _, tree_rss, _, text = child_usage(_CAMPAIGN_CHILD.format(pipe=str(pipe), root=str(tmp / f"campaign{k}")))
         doc = json.loads(text.strip().splitlines()[-1])
         walls.append(doc["wall_s"])
         stages.append(doc["stage_s"])
@@ -115,8 +116,8 @@ def recording_scale(tmp: Path, base_s: float, factors: tuple[int, ...]) -> dict:
     for k in factors:
         run = write_recording(tmp / f"rec{k}", base_s * k)
         rtde_file = run / "raw" / "rtde.csv"
-        wall, peak, _ = _child(f"from fusionctl.stages.ingest import ingest_run; ingest_run({str(run)!r})")
-        bare_wall, bare_rss, _ = _child(f"import polars as pl; pl.read_csv({str(rtde_file)!r}, separator=' ')")
+        wall, peak, _, _ = child_usage(f"from fusionctl.stages.ingest import ingest_run; ingest_run({str(run)!r})")
+        bare_wall, bare_rss, _, _ = child_usage(f"import polars as pl; pl.read_csv({str(rtde_file)!r}, separator=' ')")
         walls.append(wall)
         rss.append(peak)
         bare.append(bare_wall)
@@ -143,6 +144,6 @@ def run(quick: bool = False) -> dict:
         tmp = Path(tmp)
         figures = campaign_scale(tmp, QUICK_CAMPAIGN_FACTORS if quick else CAMPAIGN_FACTORS, fusion=not quick)
         figures.update(recording_scale(tmp, RECORDING_BASE_S[quick], RECORDING_FACTORS))
-        figures["process_start_s (baseline)"] = round(_child("pass")[0], 3)
+        figures["process_start_s (baseline)"] = round(child_usage("pass")[0], 3)
         figures["linear_or_better"] = linear_or_better(figures)
         return figures

@@ -37,7 +37,7 @@ def test_scale_measures_the_sizes_it_names(monkeypatch, quick, campaign, base_s)
 
     monkeypatch.setattr(scale, "campaign_scale", fake_campaign)
     monkeypatch.setattr(scale, "recording_scale", fake_recording)
-    monkeypatch.setattr(scale, "_child", lambda code: (0.01, 10.0, ""))
+    monkeypatch.setattr(scale, "child_usage", lambda code: (0.01, 10.0, 0.01, ""))
     figures = scale.run(quick=quick)
     assert seen == {"campaign": campaign, "fusion": not quick, "recording": (1, 10, 60), "base_s": base_s}
     assert figures["linear_or_better"] is True and "process_start_s (baseline)" in figures
@@ -55,3 +55,25 @@ def test_timeline_figures_name_the_chain_and_the_gaps():
     assert out["longest_idle_gaps"] == ["2 s from 4 s before r/c"]
     assert out["bookkeeping_s"] == 0.5
     assert timeline_figures(None) == {}
+
+
+def test_a_benchmark_child_that_fails_is_an_error_not_a_figure():
+    from fusionctl.bench._measure import child_usage
+
+    wall, rss_mb, cpu_s, out = child_usage("import sys; print(sys.argv[1:])", ("campaign", "x"))
+    assert out.strip() == "['campaign', 'x']"
+    assert wall > 0 and rss_mb > 1 and cpu_s > 0
+    with pytest.raises(RuntimeError, match=r"exit 3\).*boom"):
+        child_usage("import sys; sys.stderr.write('boom'); sys.exit(3)")
+
+
+def test_best_of_takes_each_minimum_and_returns_the_last_result(monkeypatch):
+    from fusionctl.bench import _measure
+
+    # three calls on fake clocks: wall 5, 2, 4 s and CPU 1, 3, 2 s (each minimum from another call)
+    wall = iter([0.0, 5.0, 10.0, 12.0, 20.0, 24.0])
+    cpu = iter([0.0, 1.0, 1.0, 4.0, 4.0, 6.0])
+    monkeypatch.setattr(_measure.time, "perf_counter", lambda: next(wall))
+    monkeypatch.setattr(_measure.time, "process_time", lambda: next(cpu))
+    results = iter(["a", "b", "c"])
+    assert _measure.best_of(lambda: next(results), 3) == (2.0, 1.0, "c")
