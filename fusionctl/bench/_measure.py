@@ -1,4 +1,5 @@
-"""How the benchmarks measure: the best of repeated calls, and a fresh interpreter's usage."""
+"""How the benchmarks measure: the best of repeated calls, a fresh interpreter's usage, and
+how a goal's verdict is printed."""
 
 from __future__ import annotations
 
@@ -43,3 +44,8 @@ def child_usage(code: str, args: tuple[str, ...] = ()) -> tuple[float, float, fl
     if proc.returncode:
         raise RuntimeError(f"benchmark child failed (exit {proc.returncode}): {stderr[-2000:]}")
     return wall, usage.ru_maxrss / 1024.0, usage.ru_utime + usage.ru_stime, stdout
+
+
+def verdict(ok: bool) -> str:
+    """How a benchmark prints whether a goal is met."""
+    return "met" if ok else "NOT met"

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fusionctl.bench._measure import best_of
+from fusionctl.bench._measure import best_of, verdict
 from fusionctl.core.filters import ekf_fast
 from fusionctl.core.filters.ekf import (
     EKFSettings,
@@ -213,9 +213,6 @@ def _goals(best: dict, eps: dict, rounds: list[dict]) -> dict:
     also evaluate the sensors (``kinematics``: ``ekf_fast.kinematics_pass``), so the floor
     the loop can reach is at least their sum.
     """
-    def met(ok: bool) -> str:
-        return "met" if ok else "NOT met"
-
     e2e = best["fast"] / best["floor"]
     loop = best["loop"] / best["floor"]
     joseph = best["floor_joseph"] / best["floor"]
@@ -225,10 +222,10 @@ def _goals(best: dict, eps: dict, rounds: list[dict]) -> dict:
         "fast_time_over_floor": round(e2e, 2),
         "fast_time_over_floor_per_round_min_max": [round(min(per_round), 2), round(max(per_round), 2)],
         "goal_fast_events_per_s": (f"{eps['fast']} end to end (goal >= {GOAL_FAST_EVENTS_PER_S}): "
-                                   f"{met(eps['fast'] >= GOAL_FAST_EVENTS_PER_S)}; same-run floor {eps['floor']}, "
+                                   f"{verdict(eps['fast'] >= GOAL_FAST_EVENTS_PER_S)}; same-run floor {eps['floor']}, "
                                    f"Joseph floor {eps['floor_joseph']}"),
         "goal_fast_within_floor": (f"end to end {e2e:.2f}x the floor of this run, the loop alone {loop:.2f}x "
-                                   f"(goal <= {GOAL_TIME_OVER_FLOOR}): {met(e2e <= GOAL_TIME_OVER_FLOOR)}; "
+                                   f"(goal <= {GOAL_TIME_OVER_FLOOR}): {verdict(e2e <= GOAL_TIME_OVER_FLOOR)}; "
                                    f"around the loop {(best['fast'] - best['loop']) * 1e3:.2f} ms "
                                    f"(end_to_end_parts_ms); "
                                    f"the Joseph update the back-end keeps is {joseph:.2f}x the floor by itself, "
@@ -236,7 +233,7 @@ def _goals(best: dict, eps: dict, rounds: list[dict]) -> dict:
                                    f"the sensor kinematics alone (no H assembly, gating, checks) {needed:.2f}x "
                                    f"the floor"),
         "goal_elastic_events_per_s": (f"{eps['elastic_fast']} end to end (goal >= {GOAL_ELASTIC_EVENTS_PER_S}): "
-                                      f"{met(eps['elastic_fast'] >= GOAL_ELASTIC_EVENTS_PER_S)}; same-run floor "
+                                      f"{verdict(eps['elastic_fast'] >= GOAL_ELASTIC_EVENTS_PER_S)}; same-run floor "
                                       f"{eps['elastic_floor']}"),
     }
 

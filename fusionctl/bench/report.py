@@ -41,7 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from fusionctl.bench._measure import best_of
+from fusionctl.bench._measure import best_of, verdict
 
 
 @contextlib.contextmanager
@@ -289,16 +289,13 @@ GOAL_RUN_PAGE_KB = 600.0        # ... and what a browser loads for a run page
 
 def _goals(paper_warm: float, warm: float, parts: dict, paper_sizes: dict) -> dict:
     """Issue #17's report goals, each beside the floor or baseline of this run it is judged by."""
-    def met(ok: bool) -> str:
-        return "met" if ok else "NOT met"
-
     floor = parts["figure_floor_reused_cpu_s (same axes, no data, reused figures)"]
     largest = max(v["page_with_figures_kb"] for v in paper_sizes.values())
     return {
         "goal_run_report_cpu": (f"{paper_warm:.2f} CPU-s warm with the paper's 7 estimators, {warm:.2f} with 3 "
-                                f"(goal <= {GOAL_RUN_REPORT_CPU_S}): {met(paper_warm <= GOAL_RUN_REPORT_CPU_S)}; "
+                                f"(goal <= {GOAL_RUN_REPORT_CPU_S}): {verdict(paper_warm <= GOAL_RUN_REPORT_CPU_S)}; "
                                 f"floor: the same axes drawn with no data {floor:.2f} CPU-s (reused figures); "
                                 f"where the rest goes: paper_profile_cpu_shares"),
         "goal_run_page_kb": (f"largest 7-estimator page with its figures {largest:.0f} KB "
-                             f"(goal <= {GOAL_RUN_PAGE_KB:.0f}): {met(largest <= GOAL_RUN_PAGE_KB)}"),
+                             f"(goal <= {GOAL_RUN_PAGE_KB:.0f}): {verdict(largest <= GOAL_RUN_PAGE_KB)}"),
     }
