@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -216,20 +217,17 @@ def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
                                                               compression=compression, row_group_size=ROW_GROUP_ROWS,
                                                               **level)
 
-    import statistics
-
     steps = {"bare_read": bare, "parse_sink_uncompressed": lambda: sink("uncompressed"),
              "parse_sink_zstd": lambda: sink("zstd"), "sha256": lambda: sha256_of(path), "ingest": ours}
     cpu: dict[str, list[float]] = {k: [] for k in steps}
-    bare_s = ours_s = float("inf")
-    for _ in range(repeat):
-        bare_s = min(bare_s, best_of(bare, 1)[0])
-        ours_s = min(ours_s, best_of(ours, 1)[0])
+    wall = dict.fromkeys(steps, float("inf"))
+    for _ in range(repeat):           # each call timed in wall and CPU seconds at once
         for k, fn in steps.items():
-            c0 = time.process_time()
-            fn()
-            cpu[k].append(time.process_time() - c0)
+            w, c, _ = best_of(fn, 1)
+            wall[k] = min(wall[k], w)
+            cpu[k].append(c)
     out.with_suffix(".part.parquet").unlink(missing_ok=True)
+    bare_s, ours_s = wall["bare_read"], wall["ingest"]
     mb = path.stat().st_size / 1e6
     return {"rtde_file_mb": round(mb, 1), "rtde_rows": pl.scan_parquet(out).select(pl.len()).collect().item(),
             "bare_polars_mb_s": round(mb / bare_s, 1), "ingest_rtde_mb_s": round(mb / ours_s, 1),
@@ -428,8 +426,6 @@ def simulated_ingest(tmp: Path, repeat: int) -> dict:
     beside the bare reads of the same raw files, interleaved (medians of ``repeat``); the
     first ingest of a fresh process (imports included) from a child; and the CPU split of
     an ingest of each kind (``_CpuProfile``, medians of three)."""
-    import statistics
-
     from fusionctl.stages.ingest import ingest_run
 
     run = simulate_bench_run(tmp / "sim")
