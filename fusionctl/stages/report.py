@@ -233,5 +233,5 @@ def report(path: str | Path, *, runs: str = "stale", jobs: int = 1,
 
 # load_run, load_campaign, is_campaign and campaign_evidence belong to the report model
 # (fusionctl.report.run_loader, .campaign_loader); named here too for the stage's callers.
-__all__ = ["report_run", "run_recording_file", "recording_is_stale", "report_campaign", "report_sweep", "report", "load_run", "load_campaign",
-           "is_campaign", "campaign_evidence"]
+__all__ = ["report_run", "run_recording_file", "recording_is_stale", "report_campaign", "report_sweep", "report",
+           "load_run", "load_campaign", "is_campaign", "campaign_evidence"]
