@@ -16,12 +16,12 @@ from dataclasses import dataclass
 
 import matplotlib
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure as MplFigure
 from matplotlib.patches import Patch
 from PIL import Image
 
 from fusionctl.report import figure_pool
+from fusionctl.report.canvas import ReportCanvas
 from fusionctl.report.model import colour
 
 DPI = 110
@@ -81,7 +81,7 @@ def new_figure(w: float, h: float, nrows: int = 1, ncols: int = 1, *,
         if got is not None:
             return got
     fig = MplFigure(figsize=(w, h), dpi=DPI)
-    FigureCanvasAgg(fig)
+    ReportCanvas(fig)
     left, right, top, bottom = margins
     fig.subplots_adjust(left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h,
                         wspace=wspace, hspace=hspace)
