@@ -14,6 +14,7 @@ value in metres (``data-value``), so a reader or a test can trace a cell to its 
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import math
 import os
@@ -399,11 +400,11 @@ def render_run(data: RunData, figures: list, *, recording: str | None, embed: bo
 
 
 def _rerun_version() -> str:
+    """The installed rerun-sdk's version, from its package metadata: importing the SDK for
+    it cost a report worker's first run report 0.4 CPU-s."""
     try:
-        import rerun
-
-        return str(rerun.__version__)
-    except Exception:  # the report still renders without the SDK's version string
+        return importlib.metadata.version("rerun-sdk")
+    except importlib.metadata.PackageNotFoundError:  # the page still renders without it
         return "unknown"
 
 
