@@ -141,10 +141,8 @@ class Registry:
 
     def add_entry_point(self, ep: Any) -> None:
         """Register an ``importlib.metadata.EntryPoint`` (or anything with name/value/load)."""
-        dist = getattr(ep, "dist", None)
-        package = dist.metadata["Name"] if dist is not None else ""
-        version = dist.version if dist is not None else ""
-        info = PluginInfo(name=ep.name, value=ep.value, package=package or "", package_version=version or "")
+        package, version = entry_point_registry.distribution(ep)
+        info = PluginInfo(name=ep.name, value=ep.value, package=package, package_version=version)
         old = self._plugins.get(ep.name)
         if old is not None and (old.value, old.package) != (info.value, info.package):
             old.error = (f"registered twice: by '{old.package or old.value}' and "

@@ -24,9 +24,23 @@ def entry_points(group: str) -> tuple[metadata.EntryPoint, ...]:
     return tuple(sorted(metadata.entry_points(group=group), key=lambda ep: ep.name))
 
 
+def distribution(ep) -> tuple[str, str]:
+    """(name, version) of the distribution that registered entry point ``ep``; ("", "") when
+    it has none (an entry point made by hand)."""
+    dist = getattr(ep, "dist", None)
+    return _name_and_version(dist) if dist is not None else ("", "")
+
+
+@functools.lru_cache(maxsize=256)
+def _name_and_version(dist: metadata.Distribution) -> tuple[str, str]:
+    # parsing a distribution's METADATA costs ~2 ms: once per process, not once per registry
+    return dist.metadata["Name"] or "", dist.version or ""
+
+
 def refresh() -> None:
     """Forget the cached look-ups (after installing a plugin in the same process)."""
     entry_points.cache_clear()
+    _name_and_version.cache_clear()
 
 
-__all__ = ["ESTIMATORS", "FORMATS", "GROUPS", "entry_points", "refresh"]
+__all__ = ["ESTIMATORS", "FORMATS", "GROUPS", "distribution", "entry_points", "refresh"]

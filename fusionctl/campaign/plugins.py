@@ -51,10 +51,8 @@ def plugin_identity(name: str) -> dict[str, str]:
     ep = _entry_points().get(name)
     if ep is None:
         return {"name": name, "entry_point": "", "version": ""}
-    dist = ep.dist
-    return {"name": name, "entry_point": ep.value,
-            "package": dist.name if dist is not None else "",
-            "version": dist.version if dist is not None else "",
+    package, version = registry.distribution(ep)
+    return {"name": name, "entry_point": ep.value, "package": package, "version": version,
             "source_sha256": _module_sha256(ep.module)}
 
 
