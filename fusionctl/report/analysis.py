@@ -57,6 +57,41 @@ def minmax_indices(y: np.ndarray, max_points: int) -> np.ndarray:
     return np.unique(idx)
 
 
+def polyline_column_spans(x: np.ndarray, y: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """The rows each pixel column covers when the polyline through (``x``, ``y``) is drawn one
+    pixel wide: (lo, hi) per column of a raster ``width`` columns wide, as ints (lo > hi where
+    nothing is drawn). ``x`` and ``y`` are in pixels (column 0 and row 0 at the raster's
+    left and bottom edges; a pixel k spans [k, k + 1)); NaN breaks the line; rows may lie
+    outside the raster (the caller clips)."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    ok = np.isfinite(x) & np.isfinite(y)
+    seg = ok[:-1] & ok[1:]
+    x0, x1, y0, y1 = x[:-1][seg], x[1:][seg], y[:-1][seg], y[1:][seg]
+    # segments longer than a column are cut into pieces of at most one column; a piece that
+    # crosses a column edge is split there, so each column gets the rows of its own part
+    steps = np.maximum(1, np.ceil(np.abs(x1 - x0))).astype(np.int64)
+    owner = np.repeat(np.arange(len(steps)), steps)
+    f = (np.arange(len(owner)) - np.repeat(np.cumsum(steps) - steps, steps)) / steps[owner]
+    dx, dy = (x1 - x0)[owner], (y1 - y0)[owner]
+    xa, ya = x0[owner] + dx * f, y0[owner] + dy * f
+    xb, yb = xa + dx / steps[owner], ya + dy / steps[owner]
+    ca, cb = np.floor(xa), np.floor(xb)
+    cross = ca != cb
+    edge = np.maximum(ca, cb)
+    y_edge = np.where(cross, ya + (yb - ya) * np.divide(edge - xa, xb - xa, out=np.zeros_like(xa), where=cross), yb)
+    cols = np.concatenate([ca, cb[cross], np.floor(x[ok])]).astype(np.int64)
+    ends = (np.concatenate([ya, y_edge[cross], y[ok]]), np.concatenate([y_edge, yb[cross], y[ok]]))
+    row_lo = np.floor(np.minimum(*ends)).astype(np.int64)
+    row_hi = np.floor(np.maximum(*ends)).astype(np.int64)
+    inside = (cols >= 0) & (cols < width)
+    lo = np.full(width, np.iinfo(np.int64).max, dtype=np.int64)
+    hi = np.full(width, np.iinfo(np.int64).min, dtype=np.int64)
+    np.minimum.at(lo, cols[inside], row_lo[inside])
+    np.maximum.at(hi, cols[inside], row_hi[inside])
+    return lo, hi
+
+
 def turn_angles(waypoints: np.ndarray, closed: bool | None = None) -> np.ndarray:
     """Heading change (deg, 0 = straight on) at each waypoint of a polyline in xy.
 

@@ -16,11 +16,13 @@ from dataclasses import dataclass
 
 import matplotlib
 import numpy as np
+from matplotlib.artist import Artist
+from matplotlib.colors import to_rgba_array
 from matplotlib.figure import Figure as MplFigure
 from matplotlib.patches import Patch
 from PIL import Image
 
-from fusionctl.report import figure_pool
+from fusionctl.report import analysis, figure_pool
 from fusionctl.report.canvas import ReportCanvas
 from fusionctl.report.model import colour
 
@@ -167,6 +169,65 @@ def column_points(fig: MplFigure, ax) -> int:
     """Points a time-series line needs on ``ax``: a minimum and a maximum per pixel column
     (``analysis.minmax_indices``), so decimating to it changes nothing visible."""
     return max(2, 2 * round(ax.get_position().width * fig.get_figwidth() * DPI))
+
+
+DENSE_LINE_ZORDER = 1.99   # above the bands and spans (zorder 1), below lines added after the series (2)
+
+
+def draw_dense_lines(series: dict) -> None:
+    """Draw time series as one image per axes of the axes' own pixels: per pixel column, each
+    series covers the rows its polyline passes through there, one pixel wide, in the series'
+    colour (a later series over an earlier one); ``series`` maps an axes to its
+    [(t, y, colour)]. Call it after every other artist of those axes is added: the series
+    count in the axes' limits like lines, the limits are then fixed and the image made for them.
+
+    Why not lines: a series decimated to a minimum and a maximum per pixel column is vertical
+    strokes a pixel apart, and Agg stroking 42 of them cost a third of an error figure's CPU;
+    the image is the same pixels (the strokes were drawn without anti-aliasing).
+    """
+    for ax, lines in series.items():
+        for t, y, _ in lines:
+            ok = np.isfinite(t) & np.isfinite(y)
+            if ok.any():
+                ax.update_datalim([(t[ok].min(), y[ok].min()), (t[ok].max(), y[ok].max())])
+    for ax in series:
+        ax.autoscale_view()
+    for ax in series:
+        ax.set_xlim(ax.get_xlim())
+        ax.set_ylim(ax.get_ylim())
+    for ax, lines in series.items():
+        box = ax.get_window_extent()
+        x0, y0 = int(np.floor(box.x0)), int(np.floor(box.y0))
+        width, height = int(np.ceil(box.x1)) - x0, int(np.ceil(box.y1)) - y0
+        top = np.zeros((height, width), dtype=np.uint8)      # 1 + the series on top; 0: none
+        rows = np.arange(height, dtype=np.int64)[:, None]
+        for k, (t, y, _) in enumerate(lines):
+            px = ax.transData.transform(np.column_stack([t, y]))
+            lo, hi = analysis.polyline_column_spans(px[:, 0] - x0, px[:, 1] - y0, width)
+            top[(rows >= lo) & (rows <= hi)] = k + 1
+        palette = np.zeros((len(lines) + 1, 4), dtype=np.uint8)
+        palette[1:] = np.round(to_rgba_array([c for _, _, c in lines]) * 255)
+        ax.add_artist(PixelImage(palette[top], x0, y0, zorder=DENSE_LINE_ZORDER))
+
+
+class PixelImage(Artist):
+    """An RGBA image (uint8, its first row the bottom one) drawn as it is with its bottom left
+    corner at whole pixel (``x0``, ``y0``) from the canvas's bottom left: no resampling,
+    clipped like the axes' other artists."""
+
+    def __init__(self, rgba: np.ndarray, x0: int, y0: int, **kw):
+        super().__init__()
+        self._rgba, self._x0, self._y0 = rgba, x0, y0
+        self.set(**kw)
+
+    def draw(self, renderer):
+        if not self.get_visible():
+            return
+        gc = renderer.new_gc()
+        self._set_gc_clip(gc)
+        renderer.draw_image(gc, self._x0, self._y0, self._rgba)
+        gc.restore()
+        self.stale = False
 
 
 def break_at_gaps(t: np.ndarray, *ys: np.ndarray):

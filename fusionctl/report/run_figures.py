@@ -17,16 +17,16 @@ from matplotlib.ticker import NullLocator
 
 from fusionctl.report import analysis
 from fusionctl.report.drawing import (
-    METRIC_TITLE, Figure, bar_panel, break_at_gaps, column_points, encode_png, fewer_collections,
-    pooled_figure, report_style, safe_label,
+    METRIC_TITLE, Figure, bar_panel, break_at_gaps, column_points, draw_dense_lines, encode_png,
+    fewer_collections, pooled_figure, report_style, safe_label,
 )
 from fusionctl.report.model import RunData, Trace, colour, estimator_family, estimator_order
 
-# Time series decimated to a minimum and a maximum per pixel column are drawn without
-# anti-aliasing: they are vertical strokes a pixel apart, so smoothing their edges shows
-# nothing, while its blended shades are most of a noisy series' PNG bytes (the error and
-# stream figures 2.2x smaller, issue #17's 600 KB page). Paths in space keep it.
-DENSE_LINE_ANTIALIASED = False
+# Time series decimated to a minimum and a maximum per pixel column (errors over time, the
+# streams) are drawn as pixel images without anti-aliasing (drawing.draw_dense_lines): they
+# are vertical strokes a pixel apart, so smoothing their edges showed nothing, while its
+# blended shades were most of a noisy series' PNG bytes (issue #17's 600 KB page). Paths in
+# space keep it.
 MAX_LINE_POINTS = 3000    # per line: ~3 per pixel of a 10 in figure (min/max kept where it matters)
 VERTEX_GAP_M = 0.5e-3  # Fig. 9 detail: left out on either side of an interior waypoint
 ARROW = "#e0201b"  # the paper marks the direction of motion with a red arrow
@@ -401,16 +401,16 @@ def errors_over_time(data: RunData, ref: str) -> Figure:
         return meta
     fig, axes = pooled_figure(10.5, 6.6, 3, 2, margins=(0.8, 0.2, 0.35, 0.9), wspace=0.22, hspace=0.15, sharex=True)
     columns = column_points(fig, axes[0, 0])
+    lines = {ax: [] for ax in axes.flat}
+    handles = []
     for name, es in series.items():
-        label = data.traces[name].label
         mean = np.nanmean(es.e, axis=0)
+        handles.append(Line2D([], [], color=colour(name), lw=0.7, label=safe_label(data.traces[name].label)))
         for i, ax_name in enumerate("xyz"):
             keep = analysis.minmax_indices(es.e[:, i], columns)   # the extremes stay visible
             t, e = break_at_gaps(es.t[keep], es.e[keep, i])
             for j, offset in enumerate((0.0, mean[i])):
-                ax = axes[i, j]
-                ax.plot(t, (e - offset) * 1e6, color=colour(name), lw=0.7, antialiased=DENSE_LINE_ANTIALIASED,
-                        label=safe_label(label) if i == 0 else None)
+                lines[axes[i, j]].append((t, (e - offset) * 1e6, colour(name)))
             if es.sigma is not None:
                 sl = analysis.decimate(len(es.t), columns)
                 ts, sig = break_at_gaps(es.t[sl], es.sigma[sl, i])
@@ -421,11 +421,12 @@ def errors_over_time(data: RunData, ref: str) -> Figure:
             _shade_standstill(ax, data)
             ax.axhline(0, color="#555555", lw=0.6)
             ax.set_ylabel(f"{ax_name} error (µm)")
+    draw_dense_lines(lines)
     axes[0, 0].set_title(f"estimate − {ref}")
     axes[0, 1].set_title("minus its mean (what Std measures); band: ±2σ of the estimate")
     axes[2, 0].set_xlabel("time since the first robot sample (s)")
     axes[2, 1].set_xlabel("time since the first robot sample (s)")
-    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="lower center", ncol=min(6, len(series)),
+    fig.legend(handles=handles, loc="lower center", ncol=min(6, len(series)),
                bbox_to_anchor=(0.5, 0.0))
     meta.png = encode_png(fig)
     meta.caption = (f"Estimate minus {ref} at the {ref}'s samples (the estimate is interpolated "
@@ -519,11 +520,14 @@ def streams_figure(data: RunData) -> Figure:
                      sharex=all(p.clock == "reference" for p in data.streams))
     cmap = matplotlib.colormaps["tab10"]
     columns = column_points(fig, axes[0, 0])
+    lines = {ax: [] for ax in axes[:, 0]}
     for ax, p in zip(axes[:, 0], data.streams):
+        handles = []
         for k, (label, v) in enumerate(p.columns.items()):
             keep = analysis.minmax_indices(v, columns)     # spikes stay visible
             t, y = break_at_gaps(p.t[keep], np.asarray(v, dtype=float)[keep])
-            ax.plot(t, y, lw=0.8, color=cmap(k % 10), antialiased=DENSE_LINE_ANTIALIASED, label=safe_label(label))
+            lines[ax].append((t, y, cmap(k % 10)))
+            handles.append(Line2D([], [], lw=0.8, color=cmap(k % 10), label=safe_label(label)))
         if p.key == "tracker":
             lost = ~np.all(np.isfinite(np.column_stack(list(p.columns.values()))), axis=1)
             if lost.any():
@@ -532,7 +536,8 @@ def streams_figure(data: RunData) -> Figure:
                     ax.axvspan(p.t[a], p.t[min(b, len(p.t) - 1)], color=ARROW, alpha=0.15, lw=0)
         ax.set_title(safe_label(p.title, max_len=120), loc="left")
         ax.set_ylabel(p.unit)
-        ax.legend(loc="upper right", ncol=len(p.columns))
+        ax.legend(handles=handles, loc="upper right", ncol=len(p.columns))
+    draw_dense_lines(lines)
     clock = ("time since the first robot sample (s), reference clock"
              if data.streams[0].clock == "reference" else "time since each stream's first sample (s), device clock")
     axes[-1, 0].set_xlabel(clock)

@@ -128,6 +128,73 @@ def test_minmax_decimation_keeps_extremes():
     np.testing.assert_array_equal(analysis.minmax_indices(y[:50], 2000), np.arange(50))
 
 
+def _spans_by_dense_sampling(x, y, width, samples=200_001):
+    """The rows each column's pixels hold when every segment is sampled 200 000 times."""
+    lo = np.full(width, np.iinfo(np.int64).max)
+    hi = np.full(width, np.iinfo(np.int64).min)
+    f = np.linspace(0.0, 1.0, samples)
+    for i in range(len(x)):
+        ends = [(x[i], y[i])] + ([(x[i + 1], y[i + 1])] if i + 1 < len(x) else [])
+        if not np.all(np.isfinite(ends)):
+            ends = ends[:1] if np.all(np.isfinite(ends[0])) else []
+        if not ends:
+            continue
+        xs = ends[0][0] + (ends[-1][0] - ends[0][0]) * f
+        ys = ends[0][1] + (ends[-1][1] - ends[0][1]) * f
+        c, r = np.floor(xs).astype(int), np.floor(ys).astype(int)
+        inside = (c >= 0) & (c < width)
+        np.minimum.at(lo, c[inside], r[inside])
+        np.maximum.at(hi, c[inside], r[inside])
+    return lo, hi
+
+
+def test_a_polyline_covers_in_each_pixel_column_the_rows_it_passes_through():
+    rng = np.random.default_rng(3)
+    x = np.sort(rng.uniform(-2.0, 30.0, 40))     # segments of up to 4 columns; some leave the raster
+    y = rng.uniform(-5.0, 40.0, 40)
+    y[17] = np.nan                               # breaks the line: 16 and 18 are not joined
+    for xs, ys in ((x, y), (x[::-1], y[::-1])):
+        lo, hi = analysis.polyline_column_spans(xs, ys, 26)
+        want_lo, want_hi = _spans_by_dense_sampling(xs, ys, 26)
+        np.testing.assert_array_equal(lo, want_lo)
+        np.testing.assert_array_equal(hi, want_hi)
+    lo, hi = analysis.polyline_column_spans(np.array([2.5, np.nan, 7.5]), np.array([3.2, 0.0, 4.9]), 10)
+    assert (lo[2], hi[2], lo[7], hi[7]) == (3, 3, 4, 4)   # lone points are a pixel each
+    assert np.all(lo[[0, 1, 3, 4, 5, 6, 8, 9]] > hi[[0, 1, 3, 4, 5, 6, 8, 9]])   # nothing between
+
+
+def test_dense_series_are_drawn_where_matplotlib_draws_the_same_line():
+    """draw_dense_lines' pixels against matplotlib's own non-anti-aliased 1 px line of the same
+    data on the same axes: the same places (placement, orientation, limits), within a pixel."""
+    from scipy.ndimage import binary_dilation
+
+    from fusionctl.report import drawing
+
+    t = np.linspace(0.0, 6.0, 3000)
+    y = 40 * np.sin(2.3 * t) + 15 * np.sin(17 * t)
+    y[1200:1300] = np.nan                                # a dropout stays a gap
+
+    def pixels(dense: bool) -> np.ndarray:
+        fig, axes = drawing.new_figure(6.0, 2.5)
+        ax = axes[0, 0]
+        if dense:
+            drawing.draw_dense_lines({ax: [(t, y, "#d62728")]})
+        else:
+            ax.plot(t, y, color="#d62728", lw=72 / drawing.DPI, antialiased=False, solid_capstyle="butt")
+        ax.grid(False)
+        fig.canvas.draw()
+        rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3].astype(int)
+        return np.all(np.abs(rgb - [214, 39, 40]) <= 2, axis=-1)
+
+    image, line = pixels(True), pixels(False)
+    assert image.sum() > 1000 and line.sum() > 1000
+    near = binary_dilation(line, iterations=1)
+    assert (image & near).sum() / image.sum() > 0.99
+    assert (line & binary_dilation(image, iterations=1)).sum() / line.sum() > 0.99
+    gap_columns = np.flatnonzero(image.any(axis=0))
+    assert np.diff(gap_columns).max() > 5             # the dropout's columns hold nothing
+
+
 def test_corners_and_turns():
     tri = np.array([[0, 0, 0], [0.05, 0, 0], [0, 0.05, 0], [0, 0, 0]], float)
     ang = analysis.turn_angles(tri)
@@ -673,8 +740,8 @@ def test_recording_error_entities_share_a_time_column_only_when_the_samples_agre
 def test_figure_pngs_keep_every_source_colour_in_their_small_palette(runs):
     """The PNGs are quantised to drawing.PNG_COLOURS colours: the background stays exactly white,
     and every estimator's colour (fusionctl.report.model.colour) is still in the palette, exact
-    where it fills bars and where it is a decimated time series (drawn without anti-aliasing,
-    run_figures.DENSE_LINE_ANTIALIASED)."""
+    where it fills bars and where it is a decimated time series (drawn as pixels without
+    anti-aliasing, drawing.draw_dense_lines)."""
     from PIL import Image
     import io
 
