@@ -55,6 +55,27 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
+@contextlib.contextmanager
+def flushing(path: str | Path) -> Iterator[None]:
+    """Flush the written file ``path`` to disk in a thread while the body runs (the checks of a
+    file before ``atomic_path`` renames it): its own fsync then finds little left to write.
+    An error of the flush is raised after the body."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            done = pool.submit(os.fsync, fd)
+            try:
+                yield
+            finally:
+                error = done.exception()
+        if error is not None:
+            raise error
+    finally:
+        os.close(fd)
+
+
 def _name_path(exc: BaseException, path: Path, staging: Path | None = None) -> None:
     """Make an OSError name ``path`` (the output the user knows) rather than a temporary, or
     the final place of a file written inside the ``staging`` folder of ``atomic_group``."""

@@ -20,11 +20,14 @@ import pyarrow.parquet as pq
 
 from fusionctl import __version__
 from fusionctl.errors import DataError
-from fusionctl.io.atomic import atomic_path
+from fusionctl.io.atomic import atomic_path, flushing
 
 PREFIX = "fusionctl."
 ZSTD_LEVEL = 3
 ROW_GROUP_ROWS = 131_072   # ~4 min at 500 Hz per group: one group for a run, bounded memory for an hour
+# (codec, level) of ``sink_table``: zstd, not lz4: a simulated run's robot table is 15 % smaller,
+# and no slower to write
+SINK_COMPRESSION: tuple[str, int | None] = ("zstd", ZSTD_LEVEL)
 
 
 def _writer_options(schema: pa.Schema) -> dict[str, Any]:
@@ -64,12 +67,14 @@ def write_table(df: pl.DataFrame, path: str | Path, *, schema: str | None = None
 def sink_table(lf: pl.LazyFrame, path: str | Path, *, schema: str | None = None,
                metadata: Mapping[str, Any] | Callable[[], Mapping[str, Any]] | None = None,
                on_error: Callable[[Exception], Exception] | None = None,
-               check: Callable[[Path], None] | None = None) -> None:
+               check: Callable[[Path], None] | None = None,
+               compression: tuple[str, int | None] = SINK_COMPRESSION) -> None:
     """Stream ``lf`` into ``path`` atomically, in constant memory, with the same metadata as
     ``write_table``. ``metadata`` may be a function, called once the data is written (so it
     can hold figures computed alongside). With ``schema`` the column names and types are
     checked before writing and the values (nulls, NaN, order) in the file before it is
-    renamed into place. Compression is zstd (polars' own encodings). A polars error while
+    renamed into place. ``compression`` is polars' (codec, level; None: the codec's default),
+    with polars' own encodings. A polars error while
     streaming becomes ``on_error(exc)``; ``check(written)`` runs on the written temporary
     file before the rename (raise to abandon it)."""
     from fusionctl.io import schemas
@@ -89,17 +94,18 @@ def sink_table(lf: pl.LazyFrame, path: str | Path, *, schema: str | None = None,
 
     with atomic_path(path) as tmp:
         try:
-            # zstd, not lz4: a simulated run's robot table is 15 % smaller, and no slower to write
-            lf.sink_parquet(tmp, compression="zstd", compression_level=ZSTD_LEVEL, statistics=True,
+            codec, level = compression
+            lf.sink_parquet(tmp, compression=codec, compression_level=level, statistics=True,
                             row_group_size=ROW_GROUP_ROWS, metadata=kv)
         except pl.exceptions.PolarsError as exc:
             if on_error is None:
                 raise DataError(f"cannot write table: {exc}", file=path) from None
             raise on_error(exc) from None
-        if check is not None:
-            check(tmp)
-        if spec is not None:
-            _validate_as(tmp, spec.name, path)
+        with flushing(tmp):       # the file's pages go to disk while it is checked
+            if check is not None:
+                check(tmp)
+            if spec is not None:
+                _validate_as(tmp, spec.name, path)
 
 
 def _validate_as(tmp: Path, schema: str, path: str | Path) -> None:

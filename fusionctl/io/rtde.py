@@ -46,6 +46,8 @@ BOUNDS = {"actual_q": 4 * np.pi, "target_q": 4 * np.pi, "actual_qd": 100.0, "tar
           "actual_TCP_pose": 100.0, "target_TCP_pose": 100.0, "actual_TCP_speed": 100.0,
           "target_TCP_speed": 100.0}
 GENERIC_BOUND = 1e12
+# the streamed robot log's Parquet codec (polars' name, level): see docs/ingest.md "Benchmark"
+STREAM_COMPRESSION: tuple[str, int | None] = ("lz4", None)
 
 
 @dataclass(frozen=True)
@@ -225,7 +227,8 @@ def _sink(path: Path, h: Header, opts: RtdeOptions, report: dict[str, Any], dest
     lf = _typed(path, h).with_row_index("_row").map_batches(obs, streamable=True).drop("_row")
     locate = lambda exc: locate_error(path, h, exc)  # noqa: E731
     try:
-        sink_table(lf, dest, schema="robot", metadata=meta, on_error=locate, check=check)
+        sink_table(lf, dest, schema="robot", metadata=meta, on_error=locate, check=check,
+                   compression=STREAM_COMPRESSION)
     except _Duplicates as dup:
         # the ur_rtde timer thread wrote some samples twice: write again without them
         drop = dup.rows
@@ -239,7 +242,7 @@ def _sink(path: Path, h: Header, opts: RtdeOptions, report: dict[str, Any], dest
             report.update(_rate_report(np.diff(t_ns), opts.gap_factor))
             return dict(metadata())
 
-        sink_table(lf, dest, schema="robot", metadata=meta2, on_error=locate)
+        sink_table(lf, dest, schema="robot", metadata=meta2, on_error=locate, compression=STREAM_COMPRESSION)
 
 
 def bound_of(column: str) -> float:

@@ -148,3 +148,29 @@ def test_an_oserror_names_the_output_not_the_temporary(tmp_path, monkeypatch):
         write_text(tmp_path / "out" / "metrics.json", "{}")
     assert exc.value.filename == str(tmp_path / "out" / "metrics.json")
     assert list((tmp_path / "out").iterdir()) == []
+
+
+def test_flushing_syncs_the_file_beside_the_body_and_raises_its_error(tmp_path, monkeypatch):
+    import threading
+
+    from fusionctl.io import atomic
+
+    f = tmp_path / "f.bin"
+    f.write_bytes(b"x" * 10000)
+    synced, body_thread = [], threading.get_ident()
+    real_fsync = os.fsync
+    monkeypatch.setattr(atomic.os, "fsync", lambda fd: (synced.append(threading.get_ident()), real_fsync(fd)))
+    with atomic.flushing(f):
+        pass
+    assert len(synced) == 1 and synced[0] != body_thread        # in its own thread
+
+    def failing(fd):
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(atomic.os, "fsync", failing)
+    with pytest.raises(OSError, match="Input/output error"):
+        with atomic.flushing(f):
+            pass
+    with pytest.raises(ValueError, match="the body's"):      # the body's own error wins
+        with atomic.flushing(f):
+            raise ValueError("the body's")

@@ -190,3 +190,22 @@ def test_nan_in_an_optional_column_is_kept_and_a_large_value_beside_it_refused(t
         _ingest(_with_qd(tmp_path / "bad.csv", cells), tmp_path, name="bad.parquet")
     assert exc.value.line == 7 and exc.value.column == "actual_qd_2" and "beyond +/-100" in exc.value.message
     assert not (tmp_path / "bad.parquet").exists()
+
+
+def test_stream_is_lz4_with_the_values_of_a_plain_parse(real_rtde, tmp_path):
+    """The streamed robot log is written with STREAM_COMPRESSION (lz4: the cheapest codec that
+    keeps the disk goal, docs/ingest.md) and holds the very values a zstd write of the same
+    parse holds."""
+    import pyarrow.parquet as pq
+
+    assert rtde.STREAM_COMPRESSION == ("lz4", None)
+    _, df, out = _ingest(real_rtde, tmp_path)
+    md = pq.read_metadata(out)
+    codecs = {md.row_group(g).column(j).compression for g in range(md.num_row_groups)
+              for j in range(md.num_columns)}
+    assert codecs == {"LZ4"}
+    ref = tmp_path / "zstd.parquet"
+    rtde._typed(real_rtde, rtde.read_header(real_rtde)).sink_parquet(ref, compression="zstd", compression_level=3)
+    assert df.equals(pl.read_parquet(ref))
+    names, plain = _plain_parse(real_rtde)
+    assert np.array_equal(df["t_ns"].to_numpy(), np.round(plain[:, 0] * 1e9).astype(np.int64))
