@@ -14,11 +14,15 @@ Figures (measured in this run, on files generated in a temporary folder):
   bare_polars_mb_s                polars.read_csv of that file (best of 3), the baseline
   ingest_rtde_mb_s                fusionctl's RTDE ingest of it: parse, validate, convert, hash,
                                   write Parquet (best of 3); ratio = ingest / bare (goal >= 0.8,
-                                  issue #17)
-  rtde_cpu_s                      where that ingest's CPU goes (process_time, medians of 3): the bare
-                                  read; the ingest's parse and typing streamed to Parquet unchecked,
-                                  uncompressed and with its zstd (the floor of the Parquet write);
-                                  the SHA-256 (a thread beside the parse); the whole ingest
+                                  issue #17); rtde_stream_codec and rtde_stream_mb: the stream
+  rtde_wall_s, rtde_cpu_s         where that ingest's time goes (walls best of 3, CPU process_time
+                                  medians of 3): the bare read; the ingest's parse and typing
+                                  streamed to Parquet unchecked, uncompressed, with the stream's
+                                  codec and with zstd 3 (sizes: rtde_parse_sink_mb); the SHA-256
+                                  (a thread beside the parse); the whole ingest
+  ratio_cpu, ratio_cpu_floor_...  the bare read's CPU over the ingest's, and over the floor: the
+                                  parse streamed with the stream's codec plus the SHA-256 (the
+                                  bare read keeps both cores busy: the wall ratio cannot beat it)
   one_hour_*                      (not with --quick) a one-hour recording: 500 Hz RTDE with the
                                   full recipe, 100 Hz IMU, 490 Hz optical and tracker; `ingest_run`
                                   in a child process: wall and CPU time and peak RSS (goal < 1500
@@ -48,7 +52,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from fusionctl.bench._measure import best_of, child_usage
+from fusionctl.bench._measure import best_of, child_usage, verdict
 from fusionctl.io import rtde
 
 RTDE_RATE_HZ, IMU_RATE_HZ, DAQ_RATE_HZ, TRACKER_RATE_HZ = 500.0, 100.0, 490.0, 490.0
@@ -194,11 +198,20 @@ def write_recording(root: Path, duration_s: float, *, chunk_rows: int = 100_000,
 
 
 def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
-    """Bare polars.read_csv vs fusionctl's RTDE ingest of the same file, interleaved. The
-    ingest hashes the file beside the parsing, as ``ingest_run`` does."""
+    """Bare polars.read_csv vs fusionctl's RTDE ingest of the same file, interleaved (each call
+    timed in wall and CPU seconds at once; walls: best of ``repeat``, CPU: medians). The ingest
+    hashes the file beside the parsing, as ``ingest_run`` does. Beside them, what sets the
+    floor: the ingest's parse and typing streamed to Parquet unchecked, uncompressed, with the
+    stream's codec (rtde.STREAM_COMPRESSION) and with zstd 3 (the codec before), and the SHA-256."""
     from concurrent.futures import ThreadPoolExecutor
 
     from fusionctl.io.digest import sha256_of
+    from fusionctl.io.parquet import ROW_GROUP_ROWS
+
+    part = out.with_suffix(".part.parquet")
+    codec = rtde.STREAM_COMPRESSION
+    stream_step = f"parse_sink_{codec[0]}" + (f"_{codec[1]}" if codec[1] is not None else "")
+    sizes: dict[str, float] = {}
 
     def bare() -> None:
         pl.read_csv(path, separator=" ")
@@ -209,31 +222,39 @@ def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
             st = rtde.read(path)
             st.write(out, lambda: {"ingest": st.report, "source_sha256": {path.name: sha.result()}})
 
-    def sink(compression: str) -> None:    # the ingest's parse and typing, streamed to Parquet, unchecked
-        from fusionctl.io.parquet import ROW_GROUP_ROWS, ZSTD_LEVEL
+    def sink(name: str, compression: str, level: int | None = None) -> None:
+        rtde._typed(path, rtde.read_header(path)).sink_parquet(part, statistics=True, compression=compression,
+                                                              compression_level=level,
+                                                              row_group_size=ROW_GROUP_ROWS)
+        sizes[name] = round(part.stat().st_size / 1e6, 1)
 
-        level = {"compression_level": ZSTD_LEVEL} if compression == "zstd" else {}
-        rtde._typed(path, rtde.read_header(path)).sink_parquet(out.with_suffix(".part.parquet"), statistics=True,
-                                                              compression=compression, row_group_size=ROW_GROUP_ROWS,
-                                                              **level)
-
-    steps = {"bare_read": bare, "parse_sink_uncompressed": lambda: sink("uncompressed"),
-             "parse_sink_zstd": lambda: sink("zstd"), "sha256": lambda: sha256_of(path), "ingest": ours}
+    steps = {"bare_read": bare, "parse_sink_uncompressed": lambda: sink("parse_sink_uncompressed", "uncompressed"),
+             stream_step: lambda: sink(stream_step, *codec), "parse_sink_zstd_3": lambda: sink("parse_sink_zstd_3", "zstd", 3),
+             "sha256": lambda: sha256_of(path), "ingest": ours}
     cpu: dict[str, list[float]] = {k: [] for k in steps}
     wall = dict.fromkeys(steps, float("inf"))
-    for _ in range(repeat):           # each call timed in wall and CPU seconds at once
+    for _ in range(repeat):
         for k, fn in steps.items():
             w, c, _ = best_of(fn, 1)
             wall[k] = min(wall[k], w)
             cpu[k].append(c)
-    out.with_suffix(".part.parquet").unlink(missing_ok=True)
+    part.unlink(missing_ok=True)
+    med = {k: statistics.median(v) for k, v in cpu.items()}
     bare_s, ours_s = wall["bare_read"], wall["ingest"]
     mb = path.stat().st_size / 1e6
     return {"rtde_file_mb": round(mb, 1), "rtde_rows": pl.scan_parquet(out).select(pl.len()).collect().item(),
             "bare_polars_mb_s": round(mb / bare_s, 1), "ingest_rtde_mb_s": round(mb / ours_s, 1),
             "ratio": round(bare_s / ours_s, 3), "target_ratio": GOAL_THROUGHPUT_RATIO,
-            # where the ingest's CPU goes (medians): parse + Parquet encoding is the floor above the bare read
-            "rtde_cpu_s": {k: round(statistics.median(v), 3) for k, v in cpu.items()}}
+            "ratio_goal": verdict(bare_s / ours_s >= GOAL_THROUGHPUT_RATIO),
+            "rtde_stream_codec": "/".join(str(x) for x in codec if x is not None),
+            "rtde_stream_mb": round(out.stat().st_size / 1e6, 1),
+            "rtde_parse_sink_mb": sizes,
+            "rtde_wall_s": {k: round(v, 3) for k, v in wall.items()},
+            "rtde_cpu_s": {k: round(v, 3) for k, v in med.items()},
+            # the bare read keeps both cores busy, so the wall ratio follows the CPU ratio; the
+            # floor: the parse streamed with the stream's codec plus the hash, nothing else
+            "ratio_cpu": round(med["bare_read"] / med["ingest"], 3),
+            "ratio_cpu_floor_parse_codec_sha256": round(med["bare_read"] / (med[stream_step] + med["sha256"]), 3)}
 
 
 REUSE_ENV = "FUSIONCTL_BENCH_ONE_HOUR_DIR"
