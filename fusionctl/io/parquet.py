@@ -67,7 +67,7 @@ def write_table(df: pl.DataFrame, path: str | Path, *, schema: str | None = None
 def sink_table(lf: pl.LazyFrame, path: str | Path, *, schema: str | None = None,
                metadata: Mapping[str, Any] | Callable[[], Mapping[str, Any]] | None = None,
                on_error: Callable[[Exception], Exception] | None = None,
-               check: Callable[[Path], None] | None = None,
+               check: Callable[[Path], None] | None = None, values_checked: bool = False,
                compression: tuple[str, int | None] = SINK_COMPRESSION) -> None:
     """Stream ``lf`` into ``path`` atomically, in constant memory, with the same metadata as
     ``write_table``. ``metadata`` may be a function, called once the data is written (so it
@@ -76,7 +76,8 @@ def sink_table(lf: pl.LazyFrame, path: str | Path, *, schema: str | None = None,
     renamed into place. ``compression`` is polars' (codec, level; None: the codec's default),
     with polars' own encodings. A polars error while
     streaming becomes ``on_error(exc)``; ``check(written)`` runs on the written temporary
-    file before the rename (raise to abandon it)."""
+    file before the rename (raise to abandon it); ``values_checked``: ``check`` enforces the
+    schema's value rules (finite, monotonic) itself, so the schema check reads no column again."""
     from fusionctl.io import schemas
 
     spec = None
@@ -105,15 +106,16 @@ def sink_table(lf: pl.LazyFrame, path: str | Path, *, schema: str | None = None,
             if check is not None:
                 check(tmp)
             if spec is not None:
-                _validate_as(tmp, spec.name, path)
+                _validate_as(tmp, spec.name, path, values=not (values_checked and check is not None))
 
 
-def _validate_as(tmp: Path, schema: str, path: str | Path) -> None:
-    """Check the written temporary ``tmp`` against ``schema``; errors name the final ``path``."""
+def _validate_as(tmp: Path, schema: str, path: str | Path, *, values: bool = True) -> None:
+    """Check the written temporary ``tmp`` against ``schema`` (``values``: as validate_parquet);
+    errors name the final ``path``."""
     from fusionctl.io import schemas
 
     try:
-        schemas.validate_parquet(tmp, schema)
+        schemas.validate_parquet(tmp, schema, values=values)
     except DataError as exc:
         raise type(exc)(exc.message, file=path, line=exc.line, column=exc.column, time_s=exc.time_s) from None
 

@@ -227,7 +227,7 @@ def _sink(path: Path, h: Header, opts: RtdeOptions, report: dict[str, Any], dest
     lf = _typed(path, h).with_row_index("_row").map_batches(obs, streamable=True).drop("_row")
     locate = lambda exc: locate_error(path, h, exc)  # noqa: E731
     try:
-        sink_table(lf, dest, schema="robot", metadata=meta, on_error=locate, check=check,
+        sink_table(lf, dest, schema="robot", metadata=meta, on_error=locate, check=check, values_checked=True,
                    compression=STREAM_COMPRESSION)
     except _Duplicates as dup:
         # the ur_rtde timer thread wrote some samples twice: write again without them

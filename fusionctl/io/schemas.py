@@ -274,9 +274,11 @@ def parse(text: str, *, file: str = "<schema>") -> Schema:
                   units_from_prefix=bool(doc.get("units_from_prefix", False)), file=file)
 
 
-def validate_parquet(path: str | Path, name: str) -> Schema:
+def validate_parquet(path: str | Path, name: str, *, values: bool = True) -> Schema:
     """Validate a Parquet file on disk without loading it whole: names and types from its
-    schema, nulls from its column statistics, value rules on the constrained columns only."""
+    schema, nulls from its column statistics, value rules (finite, monotonic) on the
+    constrained columns only; ``values=False`` leaves the value rules to a writer that
+    enforced them itself (then no column is read unless the statistics show nulls)."""
     import pyarrow.parquet as pq
 
     spec = get(name)
@@ -292,7 +294,7 @@ def validate_parquet(path: str | Path, name: str) -> Schema:
     for col in spec.columns:
         if col.name not in index:
             continue
-        if col.finite or col.monotonic:
+        if values and (col.finite or col.monotonic):
             check.append(col)
         elif not col.nullable:
             nulls = 0

@@ -153,6 +153,23 @@ def test_infinite_joint_angle(tmp_path):
     assert exc.value.line == 6 and exc.value.column == "actual_q_3" and "infinite value (inf)" in exc.value.message
 
 
+def test_the_robot_schemas_value_rules_are_the_ones_the_reader_enforces():
+    """The stream's schema check reads no column again (sink_table values_checked): the
+    reader's own check must cover every finite and monotonic rule of schemas/robot.toml."""
+    spec = rtde.schemas.get("robot")
+    assert {c.name for c in spec.columns if c.finite} == set(rtde.REQUIRED[1:])     # check_finite
+    assert {c.name: c.monotonic for c in spec.columns if c.monotonic} == {"t_ns": "strict"}
+
+
+@pytest.mark.parametrize("q3", ["nan", "-inf"])
+def test_a_non_finite_joint_angle_names_its_line(tmp_path, q3):
+    f = _small(tmp_path / "r.csv", [10 + 0.002 * k for k in range(12)], q3=q3)
+    with pytest.raises(DataError) as exc:
+        _ingest(f, tmp_path)
+    assert exc.value.line == 6 and exc.value.column == "actual_q_3"
+    assert not list(tmp_path.glob("*.parquet")) and not list(tmp_path.glob(".tmp-*"))
+
+
 def test_timestamps_in_ms_are_refused(tmp_path):
     f = _small(tmp_path / "r.csv", [71832.0 + 2.0 * k for k in range(8)])
     with pytest.raises(DataError) as exc:

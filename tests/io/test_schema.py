@@ -96,6 +96,19 @@ def test_validate_parquet_without_loading(tmp_path):
     assert exc.value.column == "t_ns"
 
 
+def test_validate_parquet_values_false_leaves_the_value_rules_to_the_writer(tmp_path):
+    p = tmp_path / "t.parquet"
+    _tracker(t_ns=pl.Series([1, 5, 4], dtype=pl.Int64)).write_parquet(p)
+    assert schemas.validate_parquet(p, "tracker", values=False).name == "tracker"     # order not read
+    _tracker(t_ns=pl.Series([1, None, 4], dtype=pl.Int64)).write_parquet(p)
+    with pytest.raises(SchemaError) as exc:           # nulls still seen (from the statistics)
+        schemas.validate_parquet(p, "tracker", values=False)
+    assert exc.value.column == "t_ns"
+    _tracker().drop("x").write_parquet(p)
+    with pytest.raises(SchemaError):                  # and the names and types
+        schemas.validate_parquet(p, "tracker", values=False)
+
+
 def test_bad_schema_text():
     with pytest.raises(ConfigError, match="unknown column type 'float'"):
         schemas.parse('name = "x"\nversion = 1\n[[columns]]\nname = "a"\ntype = "float"\n')
