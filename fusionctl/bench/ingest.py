@@ -10,7 +10,8 @@ Figures (measured in this run, on files generated in a temporary folder):
                                   and first ingest (from a child); and the CPU split of an ingest of each
                                   kind by PROFILE_POINTS (parse, checks, clock fit, Parquet writes, views;
                                   medians of three)
-  rtde_file_mb, rtde_rows         the official-client CSV (118-column recipe, 500 Hz) read
+  rtde_file_mb, rtde_rows         the official-client CSV (118-column recipe, 500 Hz, 200 s: 171 MB,
+                                  --quick too) read
   bare_polars_mb_s                polars.read_csv of that file (best of 3), the baseline
   ingest_rtde_mb_s                fusionctl's RTDE ingest of it: parse, validate, convert, hash,
                                   write Parquet (best of 3); ratio = ingest / bare (goal >= 0.8,
@@ -504,8 +505,9 @@ def run(quick: bool = False) -> dict:
     with tempfile.TemporaryDirectory(prefix="fusionctl-bench-ingest-") as tmp:
         tmp = Path(tmp)
         figures = simulated_ingest(tmp, repeat=3 if quick else 7)
-        # 139 MB at full size (the reference file), 14 MB quick
-        rec = write_recording(tmp / "throughput", 20.0 if quick else 200.0)
+        # 171 MB, the reference file, quick too: on a 17 MB file the fixed costs of an
+        # ingest (checks, flush, threads: ~0.03 s) hide the throughput
+        rec = write_recording(tmp / "throughput", 200.0)
         figures.update(throughput(rec / "raw" / "rtde.csv", tmp / "robot.parquet", repeat=3))
         if not quick:
             figures.update(one_hour(tmp))
