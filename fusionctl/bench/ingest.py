@@ -18,12 +18,15 @@ Figures (measured in this run, on files generated in a temporary folder):
                                   issue #17); rtde_stream_codec and rtde_stream_mb: the stream
   rtde_wall_s, rtde_cpu_s         where that ingest's time goes (walls best of 3, CPU process_time
                                   medians of 3): the bare read; the ingest's parse and typing
-                                  streamed to Parquet unchecked, uncompressed, with the stream's
+                                  streamed with nothing written (parse_streamed), and to
+                                  Parquet unchecked, uncompressed, with the stream's
                                   codec and with zstd 3 (sizes: rtde_parse_sink_mb); the SHA-256
                                   (a thread beside the parse); the whole ingest
-  ratio_cpu, ratio_cpu_floor_...  the bare read's CPU over the ingest's, and over the floor: the
-                                  parse streamed with the stream's codec plus the SHA-256 (the
-                                  bare read keeps both cores busy: the wall ratio cannot beat it)
+  ratio_cpu, ratio_cpu_floor_...  the bare read's CPU over the ingest's, over the floor (the parse
+                                  streamed with the stream's codec plus the SHA-256) and over the
+                                  parse and the SHA-256 alone (ratio_cpu_bound_parse_sha256: a free
+                                  write); the bare read keeps both cores busy, so the wall ratio
+                                  follows the CPU ratio and cannot beat these
   one_hour_*                      (not with --quick) a one-hour recording: 500 Hz RTDE with the
                                   full recipe, 100 Hz IMU, 490 Hz optical and tracker; `ingest_run`
                                   in a child process: wall and CPU time and peak RSS (goal < 1500
@@ -202,8 +205,9 @@ def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
     """Bare polars.read_csv vs fusionctl's RTDE ingest of the same file, interleaved (each call
     timed in wall and CPU seconds at once; walls: best of ``repeat``, CPU: medians). The ingest
     hashes the file beside the parsing, as ``ingest_run`` does. Beside them, what sets the
-    floor: the ingest's parse and typing streamed to Parquet unchecked, uncompressed, with the
-    stream's codec (rtde.STREAM_COMPRESSION) and with zstd 3 (the codec before), and the SHA-256."""
+    floor: the ingest's parse and typing streamed with nothing written, and to Parquet unchecked,
+    uncompressed, with the stream's codec (rtde.STREAM_COMPRESSION) and with zstd 3 (the codec
+    before), and the SHA-256."""
     from concurrent.futures import ThreadPoolExecutor
 
     from fusionctl.io.digest import sha256_of
@@ -229,7 +233,10 @@ def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
                                                               row_group_size=ROW_GROUP_ROWS)
         sizes[name] = round(part.stat().st_size / 1e6, 1)
 
-    steps = {"bare_read": bare, "parse_sink_uncompressed": lambda: sink("parse_sink_uncompressed", "uncompressed"),
+    def parse() -> None:        # the ingest's parse and typing, nothing written (a max per column)
+        rtde._typed(path, rtde.read_header(path)).select(pl.all().max()).collect(engine="streaming")
+
+    steps = {"bare_read": bare, "parse_streamed": parse, "parse_sink_uncompressed": lambda: sink("parse_sink_uncompressed", "uncompressed"),
              stream_step: lambda: sink(stream_step, *codec), "parse_sink_zstd_3": lambda: sink("parse_sink_zstd_3", "zstd", 3),
              "sha256": lambda: sha256_of(path), "ingest": ours}
     cpu: dict[str, list[float]] = {k: [] for k in steps}
@@ -255,7 +262,9 @@ def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
             # the bare read keeps both cores busy, so the wall ratio follows the CPU ratio; the
             # floor: the parse streamed with the stream's codec plus the hash, nothing else
             "ratio_cpu": round(med["bare_read"] / med["ingest"], 3),
-            "ratio_cpu_floor_parse_codec_sha256": round(med["bare_read"] / (med[stream_step] + med["sha256"]), 3)}
+            "ratio_cpu_floor_parse_codec_sha256": round(med["bare_read"] / (med[stream_step] + med["sha256"]), 3),
+            # and with a free write: the parse and the hash alone
+            "ratio_cpu_bound_parse_sha256": round(med["bare_read"] / (med["parse_streamed"] + med["sha256"]), 3)}
 
 
 REUSE_ENV = "FUSIONCTL_BENCH_ONE_HOUR_DIR"
