@@ -55,25 +55,39 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
+FLUSH_INTERVAL_S = 0.05
+
+
 @contextlib.contextmanager
-def flushing(path: str | Path) -> Iterator[None]:
-    """Flush the written file ``path`` to disk in a thread while the body runs (the checks of a
-    file before ``atomic_path`` renames it): its own fsync then finds little left to write.
-    An error of the flush is raised after the body."""
-    from concurrent.futures import ThreadPoolExecutor
+def flushing(path: str | Path, interval_s: float = FLUSH_INTERVAL_S) -> Iterator[None]:
+    """Flush the file ``path`` to disk from a thread while the body writes and checks it
+    (an fsync every ``interval_s`` and one when the body ends), so that the fsync of
+    ``atomic_path`` before the rename finds little left: the disk writes overlap the work
+    instead of following it. An error of a flush is raised after the body."""
+    import threading
 
     fd = os.open(path, os.O_RDONLY)
+    done = threading.Event()
+    errors: list[OSError] = []
+
+    def flush() -> None:
+        try:
+            while not done.wait(interval_s):
+                os.fsync(fd)
+            os.fsync(fd)
+        except OSError as exc:
+            errors.append(exc)
+
+    thread = threading.Thread(target=flush, name="fusionctl-flush", daemon=True)
+    thread.start()
     try:
-        with ThreadPoolExecutor(max_workers=1) as pool:
-            done = pool.submit(os.fsync, fd)
-            try:
-                yield
-            finally:
-                error = done.exception()
-        if error is not None:
-            raise error
+        yield
     finally:
+        done.set()
+        thread.join()
         os.close(fd)
+    if errors:
+        raise errors[0]
 
 
 def _name_path(exc: BaseException, path: Path, staging: Path | None = None) -> None:

@@ -93,7 +93,7 @@ def sink_table(lf: pl.LazyFrame, path: str | Path, *, schema: str | None = None,
         meta.update((metadata() if callable(metadata) else metadata) or {})
         return _encode(meta)
 
-    with atomic_path(path) as tmp:
+    with atomic_path(path) as tmp, flushing(tmp):     # its pages go to disk while it is written and checked
         try:
             codec, level = compression
             lf.sink_parquet(tmp, compression=codec, compression_level=level, statistics=True,
@@ -102,11 +102,10 @@ def sink_table(lf: pl.LazyFrame, path: str | Path, *, schema: str | None = None,
             if on_error is None:
                 raise DataError(f"cannot write table: {exc}", file=path) from None
             raise on_error(exc) from None
-        with flushing(tmp):       # the file's pages go to disk while it is checked
-            if check is not None:
-                check(tmp)
-            if spec is not None:
-                _validate_as(tmp, spec.name, path, values=not (values_checked and check is not None))
+        if check is not None:
+            check(tmp)
+        if spec is not None:
+            _validate_as(tmp, spec.name, path, values=not (values_checked and check is not None))
 
 
 def _validate_as(tmp: Path, schema: str, path: str | Path, *, values: bool = True) -> None:

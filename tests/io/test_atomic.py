@@ -150,27 +150,34 @@ def test_an_oserror_names_the_output_not_the_temporary(tmp_path, monkeypatch):
     assert list((tmp_path / "out").iterdir()) == []
 
 
-def test_flushing_syncs_the_file_beside_the_body_and_raises_its_error(tmp_path, monkeypatch):
+def test_flushing_syncs_the_file_from_a_thread_during_the_body_and_raises_its_error(tmp_path, monkeypatch):
     import threading
+    import time
 
     from fusionctl.io import atomic
 
     f = tmp_path / "f.bin"
-    f.write_bytes(b"x" * 10000)
+    f.write_bytes(b"")
     synced, body_thread = [], threading.get_ident()
     real_fsync = os.fsync
-    monkeypatch.setattr(atomic.os, "fsync", lambda fd: (synced.append(threading.get_ident()), real_fsync(fd)))
-    with atomic.flushing(f):
-        pass
-    assert len(synced) == 1 and synced[0] != body_thread        # in its own thread
+    monkeypatch.setattr(atomic.os, "fsync", lambda fd: (synced.append((threading.get_ident(), os.fstat(fd).st_size)),
+                                                        real_fsync(fd)))
+    with atomic.flushing(f, interval_s=0.02):
+        with open(f, "ab") as out:                 # the file grows while it is flushed
+            for _ in range(5):
+                out.write(b"x" * 4096)
+                out.flush()
+                time.sleep(0.03)
+    assert len(synced) >= 3 and all(t != body_thread for t, _ in synced)
+    assert synced[-1][1] == 5 * 4096               # the last flush saw the whole file
 
     def failing(fd):
         raise OSError(5, "Input/output error")
 
     monkeypatch.setattr(atomic.os, "fsync", failing)
     with pytest.raises(OSError, match="Input/output error"):
-        with atomic.flushing(f):
-            pass
+        with atomic.flushing(f, interval_s=0.01):
+            time.sleep(0.03)
     with pytest.raises(ValueError, match="the body's"):      # the body's own error wins
         with atomic.flushing(f):
             raise ValueError("the body's")
