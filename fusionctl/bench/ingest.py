@@ -236,8 +236,10 @@ def throughput(path: Path, out: Path, repeat: int = 3) -> dict:
     def parse() -> None:        # the ingest's parse and typing, nothing written (a max per column)
         rtde._typed(path, rtde.read_header(path)).select(pl.all().max()).collect(engine="streaming")
 
-    steps = {"bare_read": bare, "parse_streamed": parse, "parse_sink_uncompressed": lambda: sink("parse_sink_uncompressed", "uncompressed"),
-             stream_step: lambda: sink(stream_step, *codec), "parse_sink_zstd_3": lambda: sink("parse_sink_zstd_3", "zstd", 3),
+    steps = {"bare_read": bare, "parse_streamed": parse,
+             "parse_sink_uncompressed": lambda: sink("parse_sink_uncompressed", "uncompressed"),
+             stream_step: lambda: sink(stream_step, *codec),
+             "parse_sink_zstd_3": lambda: sink("parse_sink_zstd_3", "zstd", 3),
              "sha256": lambda: sha256_of(path), "ingest": ours}
     cpu: dict[str, list[float]] = {k: [] for k in steps}
     wall = dict.fromkeys(steps, float("inf"))
