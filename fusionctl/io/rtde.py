@@ -46,8 +46,8 @@ BOUNDS = {"actual_q": 4 * np.pi, "target_q": 4 * np.pi, "actual_qd": 100.0, "tar
           "actual_TCP_pose": 100.0, "target_TCP_pose": 100.0, "actual_TCP_speed": 100.0,
           "target_TCP_speed": 100.0}
 GENERIC_BOUND = 1e12
-# the streamed robot log's Parquet codec (polars' name, level): lz4 writes for the CPU of no
-# compression, zstd 3 costs 0.14 CPU-s more per 171 MB of CSV (docs/ingest.md "RTDE throughput")
+# the streamed robot log's Parquet codec (polars' name, level): lz4 writes for about the CPU of no
+# compression, zstd 3 costs 0.13-0.20 CPU-s more per 171 MB of CSV (docs/ingest.md "RTDE throughput")
 STREAM_COMPRESSION: tuple[str, int | None] = ("lz4", None)
 
 
