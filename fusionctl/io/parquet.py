@@ -20,11 +20,14 @@ import pyarrow.parquet as pq
 
 from fusionctl import __version__
 from fusionctl.errors import DataError
-from fusionctl.io.atomic import atomic_path
+from fusionctl.io.atomic import atomic_path, flushing
 
 PREFIX = "fusionctl."
 ZSTD_LEVEL = 3
 ROW_GROUP_ROWS = 131_072   # ~4 min at 500 Hz per group: one group for a run, bounded memory for an hour
+# (codec, level) of ``sink_table``: zstd, not lz4: a simulated run's robot table is 15 % smaller,
+# and no slower to write
+SINK_COMPRESSION: tuple[str, int | None] = ("zstd", ZSTD_LEVEL)
 
 
 def _writer_options(schema: pa.Schema) -> dict[str, Any]:
@@ -64,14 +67,17 @@ def write_table(df: pl.DataFrame, path: str | Path, *, schema: str | None = None
 def sink_table(lf: pl.LazyFrame, path: str | Path, *, schema: str | None = None,
                metadata: Mapping[str, Any] | Callable[[], Mapping[str, Any]] | None = None,
                on_error: Callable[[Exception], Exception] | None = None,
-               check: Callable[[Path], None] | None = None) -> None:
+               check: Callable[[Path], None] | None = None, values_checked: bool = False,
+               compression: tuple[str, int | None] = SINK_COMPRESSION) -> None:
     """Stream ``lf`` into ``path`` atomically, in constant memory, with the same metadata as
     ``write_table``. ``metadata`` may be a function, called once the data is written (so it
     can hold figures computed alongside). With ``schema`` the column names and types are
     checked before writing and the values (nulls, NaN, order) in the file before it is
-    renamed into place. Compression is zstd (polars' own encodings). A polars error while
+    renamed into place. ``compression`` is polars' (codec, level; None: the codec's default),
+    with polars' own encodings. A polars error while
     streaming becomes ``on_error(exc)``; ``check(written)`` runs on the written temporary
-    file before the rename (raise to abandon it)."""
+    file before the rename (raise to abandon it); ``values_checked``: ``check`` enforces the
+    schema's value rules (finite, monotonic) itself, so the schema check reads no column again."""
     from fusionctl.io import schemas
 
     spec = None
@@ -87,10 +93,10 @@ def sink_table(lf: pl.LazyFrame, path: str | Path, *, schema: str | None = None,
         meta.update((metadata() if callable(metadata) else metadata) or {})
         return _encode(meta)
 
-    with atomic_path(path) as tmp:
+    with atomic_path(path) as tmp, flushing(tmp):     # its pages go to disk while it is written and checked
         try:
-            # zstd, not lz4: a simulated run's robot table is 15 % smaller, and no slower to write
-            lf.sink_parquet(tmp, compression="zstd", compression_level=ZSTD_LEVEL, statistics=True,
+            codec, level = compression
+            lf.sink_parquet(tmp, compression=codec, compression_level=level, statistics=True,
                             row_group_size=ROW_GROUP_ROWS, metadata=kv)
         except pl.exceptions.PolarsError as exc:
             if on_error is None:
@@ -99,15 +105,16 @@ def sink_table(lf: pl.LazyFrame, path: str | Path, *, schema: str | None = None,
         if check is not None:
             check(tmp)
         if spec is not None:
-            _validate_as(tmp, spec.name, path)
+            _validate_as(tmp, spec.name, path, values=not (values_checked and check is not None))
 
 
-def _validate_as(tmp: Path, schema: str, path: str | Path) -> None:
-    """Check the written temporary ``tmp`` against ``schema``; errors name the final ``path``."""
+def _validate_as(tmp: Path, schema: str, path: str | Path, *, values: bool = True) -> None:
+    """Check the written temporary ``tmp`` against ``schema`` (``values``: as validate_parquet);
+    errors name the final ``path``."""
     from fusionctl.io import schemas
 
     try:
-        schemas.validate_parquet(tmp, schema)
+        schemas.validate_parquet(tmp, schema, values=values)
     except DataError as exc:
         raise type(exc)(exc.message, file=path, line=exc.line, column=exc.column, time_s=exc.time_s) from None
 

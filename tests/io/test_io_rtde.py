@@ -153,6 +153,23 @@ def test_infinite_joint_angle(tmp_path):
     assert exc.value.line == 6 and exc.value.column == "actual_q_3" and "infinite value (inf)" in exc.value.message
 
 
+def test_the_robot_schemas_value_rules_are_the_ones_the_reader_enforces():
+    """The stream's schema check reads no column again (sink_table values_checked): the
+    reader's own check must cover every finite and monotonic rule of schemas/robot.toml."""
+    spec = rtde.schemas.get("robot")
+    assert {c.name for c in spec.columns if c.finite} == set(rtde.REQUIRED[1:])     # check_finite
+    assert {c.name: c.monotonic for c in spec.columns if c.monotonic} == {"t_ns": "strict"}
+
+
+@pytest.mark.parametrize("q3", ["nan", "-inf"])
+def test_a_non_finite_joint_angle_names_its_line(tmp_path, q3):
+    f = _small(tmp_path / "r.csv", [10 + 0.002 * k for k in range(12)], q3=q3)
+    with pytest.raises(DataError) as exc:
+        _ingest(f, tmp_path)
+    assert exc.value.line == 6 and exc.value.column == "actual_q_3"
+    assert not list(tmp_path.glob("*.parquet")) and not list(tmp_path.glob(".tmp-*"))
+
+
 def test_timestamps_in_ms_are_refused(tmp_path):
     f = _small(tmp_path / "r.csv", [71832.0 + 2.0 * k for k in range(8)])
     with pytest.raises(DataError) as exc:
@@ -190,3 +207,22 @@ def test_nan_in_an_optional_column_is_kept_and_a_large_value_beside_it_refused(t
         _ingest(_with_qd(tmp_path / "bad.csv", cells), tmp_path, name="bad.parquet")
     assert exc.value.line == 7 and exc.value.column == "actual_qd_2" and "beyond +/-100" in exc.value.message
     assert not (tmp_path / "bad.parquet").exists()
+
+
+def test_stream_is_lz4_with_the_values_of_a_plain_parse(real_rtde, tmp_path):
+    """The streamed robot log is written with STREAM_COMPRESSION (lz4: the cheapest codec that
+    keeps the disk goal, docs/ingest.md) and holds the very values a zstd write of the same
+    parse holds."""
+    import pyarrow.parquet as pq
+
+    assert rtde.STREAM_COMPRESSION == ("lz4", None)
+    _, df, out = _ingest(real_rtde, tmp_path)
+    md = pq.read_metadata(out)
+    codecs = {md.row_group(g).column(j).compression for g in range(md.num_row_groups)
+              for j in range(md.num_columns)}
+    assert codecs == {"LZ4"}
+    ref = tmp_path / "zstd.parquet"
+    rtde._typed(real_rtde, rtde.read_header(real_rtde)).sink_parquet(ref, compression="zstd", compression_level=3)
+    assert df.equals(pl.read_parquet(ref))
+    names, plain = _plain_parse(real_rtde)
+    assert np.array_equal(df["t_ns"].to_numpy(), np.round(plain[:, 0] * 1e9).astype(np.int64))
