@@ -144,8 +144,7 @@ def installed() -> FormatSet:
 
 
 def _package(ep: Any) -> str:
-    dist = getattr(ep, "dist", None)
-    return (dist.metadata["Name"] or "") if dist is not None else ""
+    return registry.distribution(ep)[0]
 
 
 __all__ = ["DEFAULT_PRIORITY", "Format", "FormatSet", "installed", "load"]
