@@ -28,13 +28,18 @@ def distribution(ep) -> tuple[str, str]:
     """(name, version) of the distribution that registered entry point ``ep``; ("", "") when
     it has none (an entry point made by hand)."""
     dist = getattr(ep, "dist", None)
-    return _name_and_version(dist) if dist is not None else ("", "")
+    if dist is None:
+        return "", ""
+    try:
+        return _name_and_version(dist)
+    except TypeError:           # not hashable (a stand-in distribution): read it directly
+        return _name_and_version.__wrapped__(dist)
 
 
 @functools.lru_cache(maxsize=256)
 def _name_and_version(dist: metadata.Distribution) -> tuple[str, str]:
     # parsing a distribution's METADATA costs ~2 ms: once per process, not once per registry
-    return dist.metadata["Name"] or "", dist.version or ""
+    return dist.metadata["Name"] or "", getattr(dist, "version", "") or ""
 
 
 def refresh() -> None:
