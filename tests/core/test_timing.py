@@ -817,3 +817,67 @@ def test_refine_converges_to_the_least_squares_minimum():
     best = cost(*x)
     for do, dd in ((1e-7, 0.0), (-1e-7, 0.0), (0.0, 0.05), (0.0, -0.05)):
         assert cost(x[0] + do, x[1] + dd) > best
+
+
+@pytest.mark.parametrize("nuisance", ["gain", "rigid"])
+def test_fit_sums_in_blocks_equal_the_sums_of_the_whole_jacobian(nuisance, monkeypatch):
+    """The fit takes J^T J, J^T r, |r|^2 and the time blocks' scores summed over blocks of
+    samples (the Jacobian's projection known only at the end): they equal those of the whole
+    residual and Jacobian (themselves checked against finite differences above), with the
+    nuisance refitted or held, on all samples or a mask."""
+    import fusionctl.core.timing.refine as refine_mod
+
+    monkeypatch.setattr(refine_mod, "SUM_BLOCK", 317)        # several blocks, one ending mid-way
+    rng = np.random.default_rng(32)
+    t_ref = np.arange(0.0, 20.0, 0.002)
+    s_ref = np.column_stack([np.interp(t_ref, np.arange(0.0, 20.5, 0.25), rng.normal(size=82)) for _ in range(3)])
+    t_dev = np.arange(0.5, 19.5, 0.01)
+    truth = np.column_stack([np.interp(t_dev + 0.012, t_ref, s_ref[:, c]) for c in range(3)])
+    extra = np.stack([s_ref[:, [1, 2, 0]] ** 2], axis=2) if nuisance == "gain" else None
+    y = (2.0 * truth + 0.3 if nuisance == "gain" else truth[:, [1, 0, 2]] * [1.0, -1.0, 1.0] + 0.5)
+    y = y + rng.normal(0.0, 0.01, y.shape)
+    basis, cols = regressor_basis(t_ref, s_ref, np.ones(t_ref.size, bool), extra)
+    prob = ClockProblem(t_ref, basis, cols, t_dev, y, np.ones(t_dev.size, bool), 10.0, nuisance)
+    mask = rng.uniform(size=t_dev.size) > 0.1
+    held = prob.fit_nuisance(prob.predict(0.0105, 20.0), y)
+    for m, fixed in ((None, None), (mask, None), (mask, held)):
+        r, J = prob.residual_jacobian(0.0105, 20.0, m, fixed)
+        s = prob.sums(0.0105, 20.0, m, fixed, block_s=0.5)
+        t = t_dev if m is None else t_dev[m]
+        block = np.floor((t - t[0]) / 0.5).astype(int)
+        scores = np.zeros((block.max() + 1, 2))
+        np.add.at(scores, block, np.einsum("ncp,nc->np", J, r))
+        assert s.n == r.size and s.cost == pytest.approx(float((r * r).sum()), rel=1e-12)
+        scale = np.sqrt(np.diag(s.A))
+        np.testing.assert_allclose(s.A, np.einsum("ncp,ncq->pq", J, J), rtol=1e-9)
+        np.testing.assert_allclose(s.g / scale, np.einsum("ncp,nc->p", J, r) / scale, rtol=1e-7,
+                                   atol=1e-9 * np.sqrt(s.cost))
+        np.testing.assert_allclose(s.scores / scale, scores / scale, rtol=1e-7, atol=1e-9 * np.sqrt(s.cost))
+
+
+def test_gauss_newton_ends_where_scipy_least_squares_ends():
+    """The fit's minimiser on J^T J and J^T r alone stops where scipy's trust-region method
+    on the whole residual vector does (the same tolerances), inside and against a bound."""
+    from scipy.optimize import least_squares
+
+    from fusionctl.core.timing.gauss_newton import minimise
+
+    t = np.linspace(0.0, 4.0, 400)
+    y = 1.5 * np.exp(-0.7 * t) + 0.01 * np.random.default_rng(33).normal(size=t.size)
+
+    def fun(x):
+        return y - x[0] * np.exp(-x[1] * t)
+
+    def jac(x):
+        e = np.exp(-x[1] * t)
+        return np.column_stack([-e, x[0] * t * e])
+
+    def normal(x):
+        r, J = fun(x), jac(x)
+        return float(r @ r), J.T @ J, J.T @ r
+
+    for lo, hi in ((np.array([-10.0, -10.0]), np.array([10.0, 10.0])), (np.array([0.0, 0.0]), np.array([1.2, 5.0]))):
+        ref = least_squares(fun, [1.0, 0.1], jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
+                            xtol=1e-10, ftol=1e-10, gtol=1e-10).x
+        mine = minimise(normal, np.array([1.0, 0.1]), lo, hi, 1e-10)
+        np.testing.assert_allclose(mine, ref, rtol=1e-6, atol=1e-8)

@@ -10,6 +10,7 @@ submodule runs this file first, so a re-export here would make every sibling imp
     clock         the clock model: ClockEstimate, map_times_ns, TimingConfig
     conditioning  zero-phase low-pass and gridding of sampled signals
     xcorr         the coarse search: masked normalised cross-correlation, its peak
+    spline        the fit's cubic spline of the reference (KnotSpline)
     refine        the offset/drift least-squares fit and its uncertainty
     reference     the robot's TCP motion on a uniform grid (ReferenceMotion)
     signals       per-device signals against that motion (DeviceSignals)

@@ -177,10 +177,8 @@ def _estimate_clock(t_ref: np.ndarray, t_dev: np.ndarray, signals: dict[str, np.
     if np.count_nonzero(~inl) and np.count_nonzero(inl) > 10:
         x = refine(prob, x[0], x[1], fit_drift=fit_drift, max_drift_ppm=max_drift_ppm, mask=inl,
                     prior_weight=weight)
-    pred = prob.predict(x[0], x[1], prob.t_dev[inl])
+    params, res = prob.fit(x[0], x[1], inl)
     y = prob.y[inl]
-    params = prob.fit_nuisance(pred, y)
-    res = y - prob.apply(pred, params)
     sst = float(((y - y.mean(axis=0)) ** 2).sum())
     corr = math.sqrt(max(0.0, 1.0 - float((res * res).sum()) / sst)) if sst > 0 else 0.0
     details.update({"correlation": corr, "n_outliers": int(np.count_nonzero(~inl))})
@@ -188,7 +186,7 @@ def _estimate_clock(t_ref: np.ndarray, t_dev: np.ndarray, signals: dict[str, np.
         details["gain"] = [float(v) for v in params[:, 0]]
     else:
         details["rms_m"] = float(np.sqrt((res * res).sum(axis=1).mean()))
-    del pred, y, res, rn
+    del y, res, rn
     if corr < min_correlation:
         return fail(f"no consistent match: the best clock explains only {100 * corr ** 2:.0f} % of the "
                     f"{label}'s variance", **details)

@@ -7,119 +7,16 @@ Offsets in s, drifts in ppm, times in s relative to a shared base. Arrays only.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
-from scipy import signal
-from scipy.interpolate import CubicSpline
-from scipy.optimize import least_squares
+from scipy import fft as sp_fft
 
 from fusionctl.core.registration import rigid_fit
+from fusionctl.core.timing.gauss_newton import minimise
+from fusionctl.core.timing.spline import KnotSpline
 
 BLOCK_S = 0.5  # s: residuals are taken as independent between blocks this long (uncertainty)
-
-
-class KnotSpline:
-    """Not-a-knot cubic spline through the columns of ``y`` (M knots x Q) at the knots ``x``.
-
-    The same numbers as ``CubicSpline(x, y, axis=0)``, to the last bit (tests/core/test_timing.py;
-    except with exactly 3 knots, where scipy's dense solve rounds by the column count), in less
-    memory: it keeps the knot slopes beside ``y`` (8 bytes per knot and column instead
-    of the 32 of the polynomial coefficients, built one column at a time) and evaluates in
-    blocks of ``BLOCK`` points. A one-hour robot log is 1.8 M knots. When the two higher
-    coefficients of every interval take at most ``COEFFICIENT_BYTES`` they are computed once
-    (the fit evaluates the spline hundreds of times; a run of seconds: about 2x faster), else
-    at each evaluation for the intervals it needs (the same operations: the same bits).
-    """
-
-    BLOCK = 16384
-    COEFFICIENT_BYTES = 64 << 20
-
-    def __init__(self, x: np.ndarray, y: np.ndarray):
-        self.x = np.ascontiguousarray(x, dtype=float)
-        # C-contiguous (a copy only of a column slice such as regressor_basis's): np.take of rows
-        # of a strided view copies the whole array first (one-hour log: 30 ms a gather, not 0.1)
-        self.y = np.ascontiguousarray(y, dtype=float)
-        m, q = self.y.shape
-        self.s = np.zeros((m, q))
-        self.last = np.empty((2, q))   # the last interval's cubic and quadratic coefficients
-        for j in range(q):
-            spl = CubicSpline(self.x, self.y[:, j])
-            self.s[:-1, j] = spl.c[2]  # CubicSpline keeps the slope at each interval's left knot...
-            self.last[:, j] = spl.c[:2, -1]  # ...and not the one at the last knot: keep what needs it
-        self.coefficients = None       # (c0, c1) of every interval, when they fit COEFFICIENT_BYTES
-        if 16 * (m - 1) * q <= self.COEFFICIENT_BYTES:
-            self.coefficients = self._coefficients(np.arange(m - 1))
-
-    def _coefficients(self, i: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The cubic and quadratic coefficients (c0, c1) of the intervals ``i``, computed as
-        CubicHermiteSpline does, in its order of operations (the last interval's: scipy's)."""
-        x, y, s = self.x, self.y, self.s
-        h = (x[i + 1] - x[i])[:, None]
-        s0 = np.take(s, i, axis=0)     # row gathers: np.take is 3x faster than s[i]
-        slope = np.take(y, i + 1, axis=0) - np.take(y, i, axis=0)
-        slope /= h
-        c0 = s0 + np.take(s, i + 1, axis=0)
-        c0 -= 2 * slope
-        c0 /= h
-        c1 = slope - s0
-        c1 /= h
-        c1 -= c0
-        c0 /= h
-        end = i == x.size - 2
-        if end.any():
-            c0[end] = self.last[0]
-            c1[end] = self.last[1]
-        return c0, c1
-
-    def __call__(self, xe: np.ndarray, slopes: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-        """(len(xe), Q) values; beyond the knots the end polynomials extend (as CubicSpline).
-        ``slopes``: also the (len(xe), Q) first derivatives (per unit of x), from the same
-        intervals' coefficients (the values are the same bits either way)."""
-        x, y, s = self.x, self.y, self.s
-        m = x.size
-        out = np.empty((len(xe), y.shape[1]))
-        dout = np.empty((len(xe), y.shape[1])) if slopes else None
-        for a in range(0, len(xe), self.BLOCK):
-            xb = xe[a:a + self.BLOCK]
-            i = _interval_index(x, xb)
-            np.clip(i, 0, m - 2, out=i)
-            if self.coefficients is None:
-                c0, c1 = self._coefficients(i)
-            else:
-                c0, c1 = np.take(self.coefficients[0], i, axis=0), np.take(self.coefficients[1], i, axis=0)
-            # PPoly's evaluation: c3 + c2 z + c1 z^2 + c0 z^3, summed in this order
-            z = (xb - x[i])[:, None]
-            z2 = z * z
-            z3 = z2 * z
-            r = out[a:a + self.BLOCK]
-            np.add(0.0, np.take(y, i, axis=0), out=r)
-            s0 = np.take(s, i, axis=0)
-            if dout is not None:   # d/dz: c2 + 2 c1 z + 3 c0 z^2
-                d = dout[a:a + self.BLOCK]
-                np.multiply(c1, 2.0 * z, out=d)
-                d += s0
-                d += c0 * (3.0 * z2)
-            s0 *= z
-            r += s0
-            c1 *= z2
-            r += c1
-            c0 *= z3
-            r += c0
-        return out if dout is None else (out, dout)
-
-
-def _interval_index(x: np.ndarray, xb: np.ndarray) -> np.ndarray:
-    """``np.searchsorted(x, xb, side="right") - 1`` for sorted knots ``x``, searched only among
-    the knots between min(xb) and max(xb) (the same indices; a block of points spans a few
-    thousand of a one-hour log's 1.8 M knots, which then stay in cache)."""
-    lo_v, hi_v = xb.min(initial=np.inf), xb.max(initial=-np.inf)
-    if not (lo_v <= hi_v):          # empty, or a NaN: the plain search
-        return np.searchsorted(x, xb, side="right") - 1
-    lo = int(np.searchsorted(x, lo_v, side="right"))
-    hi = int(np.searchsorted(x, hi_v, side="right"))
-    i = np.searchsorted(x[lo:hi], xb, side="right")
-    i += lo - 1
-    return i
 
 
 def regressor_basis(t_ref: np.ndarray, s_ref: np.ndarray, valid_ref: np.ndarray,
@@ -146,7 +43,8 @@ def regressor_basis(t_ref: np.ndarray, s_ref: np.ndarray, valid_ref: np.ndarray,
                         None)
             cols[c, k] = q if same is None else same
             q += same is None
-    return basis[:, :q], cols
+    # contiguous (the spline would copy a column slice), the full-width array freed on return
+    return (basis if q == basis.shape[1] else basis[:, :q].copy()), cols
 
 
 class ClockProblem:
@@ -159,6 +57,7 @@ class ClockProblem:
 
     MEMO = 8
     MEMO_BYTES = 8 << 20     # a one-hour log's residuals (28 MB) are not kept
+    SUMS_MEMO = 64
 
     def __init__(self, t_ref, basis, cols, t_dev, s_dev, sel, epoch, nuisance):
         self.channels, self.k = cols.shape
@@ -169,7 +68,8 @@ class ClockProblem:
         self.y = s_dev[sel]
         self.epoch = epoch
         self.nuisance = nuisance
-        self._memo: list[tuple] = []     # (key, mask, fixed, residual, Jacobian or None), newest first
+        self._residuals: list[tuple] = []   # (key, mask, fixed, residual), newest first
+        self._sums: list[tuple] = []        # (key, mask, fixed, (block_s, FitSums)), newest first
 
     def predict(self, offset_s: float, drift_ppm: float, t_dev: np.ndarray | None = None, slopes: bool = False):
         """(N, C, K) regressors at the mapped device times; [:, :, 0] is the prediction.
@@ -193,12 +93,10 @@ class ClockProblem:
         if self.nuisance == "rigid":
             T = rigid_fit(pred[:, :, 0], y)
             return T[:3, :3], T[:3, 3]
-        return self._fit_gain(pred, y)[0]
-
-    def _fit_gain(self, pred: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
-        """The gain model's coefficients (C, K+1) and each channel's normal-matrix pseudo-inverse."""
-        fits = [_gain_solve(pred[:, c, :], y[:, c]) for c in range(self.channels)]
-        return np.array([f[0] for f in fits]), [f[1] for f in fits]
+        grams = [_GainGram(self.k) for _ in range(self.channels)]
+        for c, gram in enumerate(grams):
+            gram.add(pred[:, c, :], y[:, c])
+        return np.array([gram.solve()[0] for gram in grams])
 
     def apply(self, pred: np.ndarray, params) -> np.ndarray:
         if self.nuisance == "rigid":
@@ -206,118 +104,321 @@ class ClockProblem:
             return _rows_times(pred[:, :, 0], R) + t
         return np.einsum("nck,ck->nc", pred, params[:, :-1]) + params[:, -1]
 
-    def _lookup(self, key, mask, fixed, jacobian: bool):
-        for k, m, f, r, J in self._memo:
-            if k == key and m is mask and f is fixed and (J is not None or not jacobian):
-                return r, J
-        return None
+    def _rows(self, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        return (self.t_dev, self.y) if mask is None else (self.t_dev[mask], self.y[mask])
+
+    def _blocks(self, offset_s: float, drift_ppm: float, t: np.ndarray, slopes: bool):
+        """(rows, regressors, their slopes or None) for the rows of ``t``, ``SUM_BLOCK`` at a time:
+        the fit never holds the spline's values at every sample."""
+        for a in range(0, len(t), SUM_BLOCK):
+            rows = slice(a, min(a + SUM_BLOCK, len(t)))
+            out = self.predict(offset_s, drift_ppm, t[rows], slopes)
+            yield (rows, *out) if slopes else (rows, out, None)
+
+    def _nuisance(self, offset_s: float, drift_ppm: float, t: np.ndarray, y: np.ndarray):
+        """``fit_nuisance`` at (offset_s, drift_ppm) from the spline's values in blocks, and what
+        the projection needs: per channel (pseudo-inverse, normal matrix) of the gain model,
+        or the rigid model's centre (the prediction's mean, rotated)."""
+        if self.nuisance == "rigid":    # Kabsch needs the centred points: (N, 3), not (N, Q)
+            p = self.predict(offset_s, drift_ppm, t)[:, :, 0]
+            params = self.fit_nuisance(p[:, :, None], y)
+            return params, params[0] @ p.mean(axis=0)
+        grams = [_GainGram(self.k) for _ in range(self.channels)]
+        for rows, pred, _ in self._blocks(offset_s, drift_ppm, t, False):
+            for c, gram in enumerate(grams):
+                gram.add(pred[:, c, :], y[rows, c])
+        fits = [gram.solve() for gram in grams]
+        return np.array([f[0] for f in fits]), [f[1:] for f in fits]
+
+    def fit(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None):
+        """(nuisance parameters, (N, C) residual) at (offset_s, drift_ppm), from blocks."""
+        t, y = self._rows(mask)
+        params = self._nuisance(offset_s, drift_ppm, t, y)[0]
+        r = np.empty(y.shape)
+        for rows, pred, _ in self._blocks(offset_s, drift_ppm, t, False):
+            r[rows] = y[rows] - self.apply(pred, params)
+        return params, r
 
     def residual(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None,
                  fixed=None) -> np.ndarray:
-        """(N, C) device samples minus the model at (offset_s, drift_ppm), read-only. The last
-        ``MEMO`` results of at most ``MEMO_BYTES`` are kept: the fit asks again for some of
-        them (a refinement starts where the last stopped, the covariance at the solution)."""
+        """(N, C) device samples minus the model at (offset_s, drift_ppm), read-only; the
+        nuisance refitted there (``fixed`` None) or held. The last ``MEMO`` results of at most
+        ``MEMO_BYTES`` are kept (the fit asks again for some of them)."""
         key = (float(offset_s).hex(), float(drift_ppm).hex())
-        hit = self._lookup(key, mask, fixed, False)
+        hit = next((v for k, m, f, v in self._residuals if k == key and m is mask and f is fixed), None)
         if hit is not None:
-            return hit[0]
-        t, y = (self.t_dev, self.y) if mask is None else (self.t_dev[mask], self.y[mask])
-        pred = self.predict(offset_s, drift_ppm, t)  # masked: the spline only where it is needed
-        params = fixed if fixed is not None else self.fit_nuisance(pred, y)
-        return self._keep(key, mask, fixed, y - self.apply(pred, params), None)[0]
+            return hit
+        if fixed is None:
+            r = self.fit(offset_s, drift_ppm, mask)[1]
+        else:
+            t, y = self._rows(mask)
+            r = np.empty(y.shape)
+            for rows, pred, _ in self._blocks(offset_s, drift_ppm, t, False):
+                r[rows] = y[rows] - self.apply(pred, fixed)
+        r.flags.writeable = False
+        if r.nbytes <= self.MEMO_BYTES:
+            self._residuals = [(key, mask, fixed, r), *self._residuals[:self.MEMO - 1]]
+        return r
 
-    def residual_jacobian(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None,
-                          fixed=None) -> tuple[np.ndarray, np.ndarray]:
-        """``residual`` and its exact Jacobian (N, C, 2) by (offset s, drift ppm), read-only.
+    def sums(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None, fixed=None,
+             block_s: float | None = None) -> FitSums:
+        """``FitSums`` of the residuals and their exact Jacobian by (offset s, drift ppm), summed
+        over blocks of samples (neither is ever held whole); ``block_s``: also the scores
+        J_b^T r_b per time block of ``block_s`` s.
 
         The regressors' time derivatives are the spline's own; the nuisance refitted at every
         (offset, drift) (``fixed`` None) enters by variable projection: for the linear gain
         model the full derivative of the projected residual (Golub-Pereyra), for the rigid one
         its first-order part (the residual's derivative projected off the rigid motions; the
         term dropped scales with the residual, and the gradient J^T r is exact either way).
+        The last ``SUMS_MEMO`` are kept (a few numbers each): the fit asks again for some of
+        them (a refinement starts where the last stopped, the covariance at the solution).
         """
         key = (float(offset_s).hex(), float(drift_ppm).hex())
-        hit = self._lookup(key, mask, fixed, True)
-        if hit is not None:
-            return hit
-        t, y = (self.t_dev, self.y) if mask is None else (self.t_dev[mask], self.y[mask])
-        pred, slope = self.predict(offset_s, drift_ppm, t, slopes=True)
-        dt_ddrift = 1e-6 * (t - self.epoch)     # s of mapped time per ppm (per s of offset: 1)
-        ginvs = None
-        if fixed is not None:
-            params = fixed
-        elif self.nuisance == "rigid":
-            params = self.fit_nuisance(pred, y)
+        for k, m, f, s in self._sums:
+            if k == key and m is mask and f is fixed and (block_s is None or s[0] == block_s):
+                return s[1]
+        acc, W = self._accumulate(offset_s, drift_ppm, mask, fixed, block_s)
+        out = acc.total(W)
+        self._sums = [(key, mask, fixed, (block_s, out)), *self._sums[:self.SUMS_MEMO - 1]]
+        return out
+
+    def residual_jacobian(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None,
+                          fixed=None) -> tuple[np.ndarray, np.ndarray]:
+        """``residual`` and the (N, C, 2) Jacobian whose sums ``sums`` gives, whole (for
+        checks: the fit itself takes only the sums)."""
+        acc, W = self._accumulate(offset_s, drift_ppm, mask, fixed, None)
+        t, y = self._rows(mask)
+        J = np.empty((*y.shape, 2))
+        for rows, pred, slope in self._blocks(offset_s, drift_ppm, t, True):
+            J[rows] = acc.jacobian(*acc.block(pred, slope, y[rows], t[rows])[1:], W)
+        return self.residual(offset_s, drift_ppm, mask, fixed), J
+
+    def _accumulate(self, offset_s, drift_ppm, mask, fixed, block_s):
+        """The accumulated sums of every block and the projection's coefficients W."""
+        t, y = self._rows(mask)
+        if fixed is None:
+            params, extra = self._nuisance(offset_s, drift_ppm, t, y)
         else:
-            params, ginvs = self._fit_gain(pred, y)
-        r = self.apply(pred, params)
-        np.subtract(y, r, out=r)                 # y - model, in the model's array
-        J = np.empty((*r.shape, 2))
-        if self.nuisance == "rigid":
-            R = params[0]
-            v = _rows_times(slope[:, :, 0], R)       # d(model)/dt at fixed (R, t)
-            rigid = None if fixed is not None else _RigidMotions(_rows_times(pred[:, :, 0], R))
-            for p, w in enumerate((None, dt_ddrift)):
-                Jp = -v if w is None else v * -w[:, None]
-                if rigid is not None:
-                    rigid.project_off(Jp)
-                J[..., p] = Jp
-            return self._keep(key, mask, fixed, r, J)
+            params, extra = fixed, None
+        acc = (_RigidSums if self.nuisance == "rigid" else _GainSums)(self, params, extra)
+        block = None if block_s is None else np.floor((t - t[0]) / block_s).astype(np.int64)
+        acc.scores = None if block is None else int(block.max()) + 1
+        for rows, pred, slope in self._blocks(offset_s, drift_ppm, t, True):
+            acc.add(*acc.block(pred, slope, y[rows], t[rows]), None if block is None else block[rows])
+        return acc, acc.projection()
+
+
+
+class FitSums(NamedTuple):
+    """What the 2-parameter fit needs of the residuals r and their Jacobian J by (offset s,
+    drift ppm): ``cost`` sum r^2, ``A`` J^T J (2, 2), ``g`` J^T r (2,), ``n`` the residuals'
+    element count, ``scores`` J_b^T r_b per time block (B, 2) when asked for, else None."""
+    cost: float
+    A: np.ndarray
+    g: np.ndarray
+    n: int
+    scores: np.ndarray | None
+
+
+class _Sums:
+    """Sums over blocks of the residuals r, the Jacobian Jf at fixed nuisance and the fields F
+    of the nuisance's projection: the full Jacobian is J = Jf + F W, W (L, 2) known only once
+    every block is summed, so the sums are of Jf, F and r (J^T J = Jf^T Jf + Jf^T F W + ...)."""
+
+    def __init__(self, prob: ClockProblem, params, extra, fields: int):
+        self.prob, self.params, self.extra = prob, params, extra
+        self.cost, self.n = 0.0, 0
+        self.JJ, self.Jr = np.zeros((2, 2)), np.zeros(2)
+        self.FJ, self.Fr = np.zeros((fields, 2)), np.zeros(fields)
+        self.scores: int | None = None      # the time blocks' count, then their sums
+        self.blocks_Jr = self.blocks_Fr = None
+
+    def add(self, r: np.ndarray, Jf: np.ndarray, F, block: np.ndarray | None) -> None:
+        """One block's sums; ``block``: each row's time block (for the scores)."""
+        Jf2 = Jf.reshape(-1, 2)
+        r1 = r.ravel()
+        self.cost += float(r1 @ r1)
+        self.n += r1.size
+        self.JJ += Jf2.T @ Jf2
+        row_Jr = np.einsum("ncp,nc->np", Jf, r)
+        self.Jr += row_Jr.sum(axis=0)
+        row_Fr = self.add_fields(r, Jf, F)
+        if block is not None:
+            if self.blocks_Jr is None:
+                self.blocks_Jr = np.zeros((self.scores, 2))
+                self.blocks_Fr = np.zeros((self.scores, self.FJ.shape[0]))
+            for p in range(2):
+                self.blocks_Jr[:, p] += np.bincount(block, row_Jr[:, p], self.scores)
+            for q in range(row_Fr.shape[1]):
+                self.blocks_Fr[:, q] += np.bincount(block, row_Fr[:, q], self.scores)
+
+    def total(self, W: np.ndarray | None) -> FitSums:
+        if W is None:
+            A, g = self.JJ.copy(), self.Jr.copy()
+            scores = self.blocks_Jr
+        else:
+            A = self.JJ + self.FJ.T @ W + W.T @ self.FJ + W.T @ self.gram() @ W
+            g = self.Jr + W.T @ self.Fr
+            scores = None if self.blocks_Jr is None else self.blocks_Jr + self.blocks_Fr @ W
+        return FitSums(self.cost, A, g, self.n, scores)
+
+
+class _GainSums(_Sums):
+    """The gain model's: per channel c, F = [its K regressors, 1] ((K+1) fields each)."""
+
+    def __init__(self, prob, params, extra):
+        super().__init__(prob, params, extra, prob.channels * (prob.k + 1))
+        self.Sr = np.zeros((prob.channels, prob.k, 2))    # slopes^T [r, r dt/d(drift)]
+
+    def block(self, pred, slope, y, t):
+        """(r, Jf, fields) of one block."""
+        r = self.prob.apply(pred, self.params)
+        np.subtract(y, r, out=r)
+        Jf = np.empty((*r.shape, 2))
+        w = 1e-6 * (t - self.prob.epoch)     # s of mapped time per ppm (per s of offset: 1)
         # -d(model)/dt at fixed coefficients (negated coefficients: the same bits, negated)
-        np.einsum("nck,ck->nc", slope, -params[:, :-1], out=J[..., 0])
-        np.multiply(J[..., 0], dt_ddrift[:, None], out=J[..., 1])
-        if ginvs is not None:
-            g = np.empty((len(t), 2))             # d(model)/d(offset, drift), then r times dt/d(...)
-            rw = np.empty((len(t), 2))
-            for c in range(self.channels):
-                np.negative(J[:, c, 0], out=g[:, 0])
-                np.multiply(g[:, 0], dt_ddrift, out=g[:, 1])
-                rw[:, 0] = r[:, c]
-                np.multiply(r[:, c], dt_ddrift, out=rw[:, 1])
-                # X^T g - dX^T r, with X = [regressors, 1] and dX = [slopes * dt/dtheta, 0]
-                v = np.vstack([pred[:, c, :].T @ g - slope[:, c, :].T @ rw, g.sum(axis=0)])
-                u = ginvs[c] @ v
-                J[:, c, :] += _rows_times(pred[:, c, :], u[:-1].T) + u[-1]
-        return self._keep(key, mask, fixed, r, J)
+        np.einsum("nck,ck->nc", slope, -self.params[:, :-1], out=Jf[..., 0])
+        np.multiply(Jf[..., 0], w[:, None], out=Jf[..., 1])
+        return r, Jf, (pred, slope, w)
 
-    def _keep(self, key, mask, fixed, r: np.ndarray, J: np.ndarray | None):
-        """(r, J), read-only, remembered when small."""
-        r.flags.writeable = False
-        if J is not None:
-            J.flags.writeable = False
-        if r.nbytes + (0 if J is None else J.nbytes) <= self.MEMO_BYTES:
-            self._memo = [(key, mask, fixed, r, J), *self._memo[:self.MEMO - 1]]
-        return r, J
+    def add_fields(self, r, Jf, F):
+        pred, slope, w = F
+        k1 = self.prob.k + 1
+        row_Fr = np.empty((len(r), self.FJ.shape[0]))
+        for c in range(self.prob.channels):
+            at = slice(c * k1, c * k1 + self.prob.k)
+            X = pred[:, c, :]
+            self.FJ[at] += X.T @ Jf[:, c, :]
+            self.FJ[at.stop] += Jf[:, c, :].sum(axis=0)
+            row_Fr[:, at] = X * r[:, c, None]
+            row_Fr[:, at.stop] = r[:, c]
+            rw = np.column_stack([r[:, c], r[:, c] * w])
+            self.Sr[c] += slope[:, c, :].T @ rw
+        self.Fr += row_Fr.sum(axis=0)
+        return row_Fr
+
+    def gram(self) -> np.ndarray:
+        k1 = self.prob.k + 1
+        G = np.zeros((self.FJ.shape[0],) * 2)
+        for c, (_, Gc) in enumerate(self.extra):
+            G[c * k1:(c + 1) * k1, c * k1:(c + 1) * k1] = Gc
+        return G
+
+    def projection(self) -> np.ndarray | None:
+        """W: per channel u = G^+ (X^T g - dX^T r w), g = d(model)/d(offset, drift) = -Jf, X =
+        [regressors, 1], dX = [slopes dt/d(...), 0]: the derivative of the refitted coefficients."""
+        if self.extra is None:
+            return None
+        k1 = self.prob.k + 1
+        W = np.empty_like(self.FJ)
+        for c, (ginv, _) in enumerate(self.extra):
+            v = -self.FJ[c * k1:(c + 1) * k1].copy()
+            v[:-1] -= self.Sr[c]
+            W[c * k1:(c + 1) * k1] = ginv @ v
+        return W
+
+    def jacobian(self, Jf, F, W):
+        if W is None:
+            return Jf
+        pred = F[0]
+        k1 = self.prob.k + 1
+        for c in range(self.prob.channels):
+            u = W[c * k1:(c + 1) * k1]
+            Jf[:, c, :] += _rows_times(pred[:, c, :], u[:-1].T) + u[-1]
+        return Jf
 
 
-def _gain_solve(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least squares ``y ~ X b + bias`` by normal equations summed in blocks of
-    ``GRAM_BLOCK`` rows (no copy of the design matrix): (b then bias, (K+1) and the
-    pseudo-inverse of [X, 1]^T [X, 1]). Columns are scaled to unit RMS first and directions
+class _RigidSums(_Sums):
+    """The rigid model's: the 6 rigid motions of the modelled points q, translations and
+    rotations about a centre q0 (any centre spans the same motions; the points' mean keeps
+    the sums well conditioned): F^T v = [sum v, sum (q - q0) x v]."""
+
+    def __init__(self, prob, params, extra):
+        super().__init__(prob, params, extra, 6)
+        self.centre = extra if extra is not None else np.zeros(3)
+        self.S, self.sd = np.zeros((3, 3)), np.zeros(3)   # sums of d d^T and of d = q - q0
+
+    def block(self, pred, slope, y, t):
+        R, shift = self.params
+        q = _rows_times(pred[:, :, 0], R)
+        r = y - (q + shift)
+        v = _rows_times(slope[:, :, 0], R)     # d(model)/dt at fixed (R, t)
+        w = 1e-6 * (t - self.prob.epoch)
+        Jf = np.empty((*r.shape, 2))
+        np.negative(v, out=Jf[..., 0])
+        np.multiply(v, -w[:, None], out=Jf[..., 1])
+        q -= self.centre
+        return r, Jf, q
+
+    def add_fields(self, r, Jf, d):
+        for p in range(2):
+            self.FJ[:3, p] += Jf[..., p].sum(axis=0)
+            self.FJ[3:, p] += np.cross(d, Jf[..., p]).sum(axis=0)
+        self.S += d.T @ d
+        self.sd += d.sum(axis=0)
+        row_Fr = np.concatenate([r, np.cross(d, r)], axis=1)
+        self.Fr += row_Fr.sum(axis=0)
+        return row_Fr
+
+    def gram(self) -> np.ndarray:
+        """F^T F: translations N I, rotations tr(S) I - S, between them (e_j x sum d)_i."""
+        G = np.zeros((6, 6))
+        G[:3, :3] = (self.n // 3) * np.eye(3)
+        G[3:, 3:] = np.trace(self.S) * np.eye(3) - self.S
+        G[:3, 3:] = np.cross(np.eye(3), self.sd).T
+        G[3:, :3] = G[:3, 3:].T
+        return G
+
+    def projection(self) -> np.ndarray | None:
+        """W = -(F^T F)^+ F^T Jf: the least-squares part of Jf along the rigid motions, removed."""
+        if self.extra is None:
+            return None
+        return -np.linalg.lstsq(self.gram(), self.FJ, rcond=None)[0]
+
+    def jacobian(self, Jf, d, W):
+        if W is None:
+            return Jf
+        for p in range(2):       # + t_p + a_p x d
+            Jf[..., p] += W[:3, p] + np.cross(W[3:, p], d)
+        return Jf
+
+
+class _GainGram:
+    """Least squares ``y ~ X b + bias`` by normal equations summed over blocks of rows (``add``;
+    no copy of the design matrix), solved by ``solve``: (b then bias (K+1), the pseudo-inverse
+    of [X, 1]^T [X, 1], that matrix). Columns are scaled to unit RMS first and directions
     whose eigenvalue is below ``GRAM_RCOND`` of the largest dropped (as lstsq's rank cut)."""
-    n, k = X.shape
-    G = np.zeros((k + 1, k + 1))
-    m = np.zeros(k + 1)
-    for a in range(0, n, GRAM_BLOCK):
-        Xb, yb = X[a:a + GRAM_BLOCK], y[a:a + GRAM_BLOCK]
-        G[:k, :k] += Xb.T @ Xb
-        colsum = Xb.sum(axis=0)
-        G[:k, k] += colsum
-        m[:k] += Xb.T @ yb
-        m[k] += yb.sum()
-    G[k, :k] = G[:k, k]
-    G[k, k] = n
-    scale = np.sqrt(np.diag(G) / n)
-    scale[scale == 0] = 1.0
-    Gs = G / np.outer(scale, scale)
-    w, V = np.linalg.eigh(Gs)
-    keep = w > GRAM_RCOND * w[-1]
-    inv_s = (V[:, keep] / w[keep]) @ V[:, keep].T
-    ginv = inv_s / np.outer(scale, scale)
-    return ginv @ m, ginv
+
+    def __init__(self, k: int):
+        self.k, self.n = k, 0
+        self.G = np.zeros((k + 1, k + 1))
+        self.m = np.zeros(k + 1)
+
+    def add(self, X: np.ndarray, y: np.ndarray) -> None:
+        k = self.k
+        for a in range(0, len(X), GRAM_BLOCK):
+            Xb, yb = X[a:a + GRAM_BLOCK], y[a:a + GRAM_BLOCK]
+            self.G[:k, :k] += Xb.T @ Xb
+            self.G[:k, k] += Xb.sum(axis=0)
+            self.m[:k] += Xb.T @ yb
+            self.m[k] += yb.sum()
+        self.n += len(X)
+
+    def solve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        k, G = self.k, self.G.copy()
+        G[k, :k] = G[:k, k]
+        G[k, k] = self.n
+        scale = np.sqrt(np.diag(G) / max(self.n, 1))
+        scale[scale == 0] = 1.0
+        w, V = np.linalg.eigh(G / np.outer(scale, scale))
+        keep = w > GRAM_RCOND * w[-1]
+        ginv = ((V[:, keep] / w[keep]) @ V[:, keep].T) / np.outer(scale, scale)
+        return ginv @ self.m, ginv, G
 
 
 GRAM_BLOCK = 65536      # rows a block of the normal equations (a few MB of temporaries)
+SUM_BLOCK = GRAM_BLOCK  # rows a block of the fit's sums (the same: the same Gram sums either way)
 GRAM_RCOND = 1e-12      # eigenvalue cut of the scaled normal matrix (singular values below 1e-6)
 
 
@@ -327,86 +428,55 @@ def _rows_times(a: np.ndarray, m: np.ndarray) -> np.ndarray:
     return (m @ a.T).T
 
 
-class _RigidMotions:
-    """The rigid motions of the points ``q`` (N, 3): translations and rotations w x (q - mean q)."""
-
-    def __init__(self, q: np.ndarray):
-        self.qc = q - q.mean(axis=0)
-        S = self.qc.T @ self.qc
-        self.M = np.trace(S) * np.eye(3) - S     # <w_j x qc, w_k x qc>
-
-    def project_off(self, v: np.ndarray) -> None:
-        """Remove from the (N, 3) field ``v``, in place, its least-squares part along them."""
-        C = self.qc.T @ v                         # sum of qc x v: the antisymmetric part of C
-        b = np.array([C[1, 2] - C[2, 1], C[2, 0] - C[0, 2], C[0, 1] - C[1, 0]])
-        a = np.linalg.lstsq(self.M, b, rcond=None)[0]
-        cross = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])  # a x
-        shift = _rows_times(self.qc, cross)
-        shift += v.mean(axis=0)
-        v -= shift
-
-
-TOLERANCE = 1e-8                      # least_squares' xtol, ftol and gtol: far below the fit's sigma (1e-12: 1.3x the CPU, mapping errors vs the true clocks within 0.5 us; docs/timing.md)
-
-
-def _least_squares(fun_jac, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """argmin |r(x)|^2 within [lo, hi] (scipy's trust-region reflective method); ``fun_jac(x)``
-    gives (r, dr/dx), both from one evaluation: scipy asks for the Jacobian where it last
-    evaluated the residuals."""
-    last: dict = {}
-
-    def fun(x: np.ndarray) -> np.ndarray:
-        r, J = fun_jac(x)
-        last.update(x=x.copy(), J=J)
-        return r
-
-    def jac(x: np.ndarray, *_) -> np.ndarray:
-        return last["J"] if np.array_equal(last.get("x"), x) else fun_jac(x)[1]
-
-    x0 = np.clip(np.asarray(x0, float), lo, hi)
-    return least_squares(fun, x0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
-                         xtol=TOLERANCE, ftol=TOLERANCE, gtol=TOLERANCE).x
+TOLERANCE = 1e-8   # the fit's xtol, ftol and gtol (least_squares' meaning): far below the fit's sigma (1e-12: 1.3x the CPU, mapping errors vs the true clocks within 0.5 us; docs/timing.md)
 
 
 def refine(problem: ClockProblem, offset0: float, drift0: float, *, fit_drift: bool, max_drift_ppm: float,
             mask: np.ndarray | None = None, fixed=None, span_ms: float = 50.0,
             prior_weight: float = 0.0) -> np.ndarray:
-    """Least-squares (offset, drift) around (offset0, drift0); x in (ms from offset0, ppm).
+    """Least-squares (offset, drift) around (offset0, drift0); x in (ms from offset0, ppm),
+    by ``gauss_newton.minimise`` on the problem's sums (``ClockProblem.sums``).
 
     ``prior_weight`` w adds the residual w * drift_ppm: a zero-mean Gaussian prior on the drift.
     """
-    if fit_drift:
-        def fun(x):
-            r, J = problem.residual_jacobian(offset0 + x[0] * 1e-3, x[1], mask, fixed)
-            J = J.reshape(-1, 2) * np.array([1e-3, 1.0])      # x[0] in ms
-            if prior_weight > 0:
-                return np.append(r.ravel(), prior_weight * x[1]), np.vstack([J, [0.0, prior_weight]])
-            return r.ravel(), J
-        x = _least_squares(fun, np.array([0.0, drift0]), np.array([-span_ms, -max_drift_ppm]),
-                           np.array([span_ms, max_drift_ppm]))
-        return np.array([offset0 + x[0] * 1e-3, x[1]])
+    units = np.array([1e-3, 1.0])          # x[0] in ms
 
-    def fun1(x):
-        r, J = problem.residual_jacobian(offset0 + x[0] * 1e-3, drift0, mask, fixed)
-        return r.ravel(), J[..., :1].reshape(-1, 1) * 1e-3
-    x = _least_squares(fun1, np.array([0.0]), np.array([-span_ms]), np.array([span_ms]))
+    def normal(x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        drift = x[1] if fit_drift else drift0
+        s = problem.sums(offset0 + x[0] * 1e-3, drift, mask, fixed)
+        A, g = s.A * np.outer(units, units), s.g * units
+        if not fit_drift:
+            return s.cost, A[:1, :1], g[:1]
+        w2 = prior_weight * prior_weight
+        return s.cost + w2 * x[1] * x[1], A + np.diag([0.0, w2]), g + np.array([0.0, w2 * x[1]])
+
+    if fit_drift:
+        x = minimise(normal, np.array([0.0, drift0]), np.array([-span_ms, -max_drift_ppm]),
+                     np.array([span_ms, max_drift_ppm]), TOLERANCE)
+        return np.array([offset0 + x[0] * 1e-3, x[1]])
+    x = minimise(normal, np.array([0.0]), np.array([-span_ms]), np.array([span_ms]), TOLERANCE)
     return np.array([offset0 + x[0] * 1e-3, drift0])
 
 
 def noise_scale(r: np.ndarray) -> tuple[float, float]:
-    """Residual variance per element and the integrated autocorrelation time (samples, >= 1)."""
+    """Residual variance per element and the integrated autocorrelation time (samples, >= 1):
+    1 + 2 x the sum of the normalised autocorrelation up to its first lag at or below 0, each
+    channel's by FFT (one real transform of the zero-padded channel: 3 arrays of its length)."""
     r = r.reshape(r.shape[0], -1)
-    s2 = float((r * r).mean()) if r.size else 0.0
+    s2 = float(np.einsum("nc,nc->", r, r)) / r.size if r.size else 0.0
     tau = 1.0
     for c in range(r.shape[1]):
         e = r[:, c] - r[:, c].mean()
         if e.size < 8 or not np.any(e):
             continue
-        ac = signal.correlate(e, e, mode="full", method="fft")[e.size - 1:]
-        ac = ac / ac[0]
-        neg = np.flatnonzero(ac[1:] <= 0)
-        stop = int(neg[0]) + 1 if neg.size else ac.size
-        tau = max(tau, 1.0 + 2.0 * float(ac[1:stop].sum()))
+        n = sp_fft.next_fast_len(2 * e.size - 1, real=True)
+        power = np.abs(sp_fft.rfft(e, n))
+        power *= power
+        ac = sp_fft.irfft(power, n)[:e.size]
+        del power
+        below = ac[1:] <= 0.0
+        stop = int(np.argmax(below)) + 1 if below.any() else ac.size
+        tau = max(tau, 1.0 + 2.0 * float(ac[1:stop].sum()) / float(ac[0]))
     return s2, tau
 
 
@@ -421,17 +491,13 @@ def data_covariance(prob: ClockProblem, x: np.ndarray, inl: np.ndarray | None, f
     blocks of the squared scores J_b^T r_b (too small when the errors last longer than a
     block). Neither alone was right on the simulated campaign; the larger was.
     """
-    r0, J = prob.residual_jacobian(x[0], x[1], inl)
-    J = J if fit_drift else J[..., :1]     # (N, C, P) by (offset s, drift ppm)
-    t = prob.t_dev if inl is None else prob.t_dev[inl]
-    A = np.einsum("ncp,ncq->pq", J, J)
+    p = 2 if fit_drift else 1                # by (offset s, drift ppm)
+    s = prob.sums(x[0], x[1], inl, block_s=block_s)
+    A = s.A[:p, :p]
     Ai = np.linalg.inv(A)
-    score = np.einsum("ncp,nc->np", J, r0)
-    block = np.floor((t - t[0]) / block_s).astype(np.int64)
-    sums = np.zeros((int(block.max()) + 1, J.shape[-1]))
-    np.add.at(sums, block, score)
+    sums = s.scores[:, :p]
     sandwich = Ai @ (sums.T @ sums) @ Ai
-    s2, tau = noise_scale(r0)
+    s2, tau = noise_scale(prob.residual(x[0], x[1], inl))
     white = s2 * tau * Ai
     scale = np.sqrt(np.maximum(np.diag(sandwich), np.diag(white)) / np.maximum(np.diag(white), 1e-300))
     return A, white * np.outer(scale, scale)
@@ -490,11 +556,10 @@ def window_check(prob: ClockProblem, x: np.ndarray, params, inl: np.ndarray) -> 
             continue
         xw = refine(prob, x[0], x[1], fit_drift=False, max_drift_ppm=1.0, mask=m, fixed=params, span_ms=20.0)
         # 1-sigma of the window offset from the local curvature of the cost
-        r0, J = prob.residual_jacobian(xw[0], x[1], m, params)
-        J = J[..., 0].ravel()
-        jj = float(J @ J)
-        dof = max(r0.size - 1, 1)
-        sigma = math.sqrt(float((r0 * r0).sum()) / dof / jj) if jj > 0 else math.inf
+        s = prob.sums(xw[0], x[1], m, params)
+        jj = float(s.A[0, 0])
+        dof = max(s.n - 1, 1)
+        sigma = math.sqrt(s.cost / dof / jj) if jj > 0 else math.inf
         dev = float(xw[0] - x[0])
         windows.append({"t_dev_s": float(0.5 * (edges[i] + edges[i + 1])), "offset_dev_s": dev,
                         "sigma_s": sigma if math.isfinite(sigma) else None})
