@@ -32,8 +32,9 @@ Figures (measured in this run, on files generated in a temporary folder):
                                   one_hour_steps_wall_cpu_s: wall and CPU s of each step that
                                   ingest_run announces (where the time goes);
                                   one_hour_profile_cpu_s: its CPU s by ONE_HOUR_PROFILE_POINTS
-                                  (PROFILE_POINTS and the fit's spline, nuisance fits, residual
-                                  and Jacobian assembly, autocorrelation; each exclusive)
+                                  (PROFILE_POINTS and the fit's spline, nuisance fits, the sums
+                                  of residuals and Jacobian over blocks, autocorrelation; each
+                                  exclusive)
 """
 
 from __future__ import annotations
@@ -326,10 +327,10 @@ ONE_HOUR_PROFILE_POINTS = PROFILE_POINTS + (
     ("clock fit: spline values and slopes at the mapped times", "fusionctl.core.timing.refine", "KnotSpline.__call__"),
     ("clock fit: nuisance fits (normal equations, rigid_fit)", "fusionctl.core.timing.refine",
      "ClockProblem.fit_nuisance"),
-    ("clock fit: nuisance fits (normal equations, rigid_fit)", "fusionctl.core.timing.refine", "ClockProblem._fit_gain"),
-    ("clock fit: residuals and Jacobian assembled", "fusionctl.core.timing.refine", "ClockProblem.residual"),
-    ("clock fit: residuals and Jacobian assembled", "fusionctl.core.timing.refine",
-     "ClockProblem.residual_jacobian"),
+    ("clock fit: nuisance fits (normal equations, rigid_fit)", "fusionctl.core.timing.refine", "ClockProblem._nuisance"),
+    ("clock fit: residuals and Jacobian sums over blocks", "fusionctl.core.timing.refine", "ClockProblem._accumulate"),
+    ("clock fit: residuals and Jacobian sums over blocks", "fusionctl.core.timing.refine", "ClockProblem.fit"),
+    ("clock fit: residuals and Jacobian sums over blocks", "fusionctl.core.timing.refine", "ClockProblem.residual"),
     ("clock fit: residuals' autocorrelation (FFT)", "fusionctl.core.timing.refine", "noise_scale"),
 )
 

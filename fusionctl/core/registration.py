@@ -142,7 +142,12 @@ def rigid_fit(a: np.ndarray, b: np.ndarray, weights: np.ndarray | None = None) -
     w = np.ones(len(a)) if weights is None else np.asarray(weights, float)
     w = w / w.sum()
     ca, cb = w @ a, w @ b
-    H = (a - ca).T @ ((b - cb) * w[:, None])
+    return rigid_from_moments(ca, cb, (a - ca).T @ ((b - cb) * w[:, None]))
+
+
+def rigid_from_moments(ca: np.ndarray, cb: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """``rigid_fit``'s transform from the centroids ``ca``, ``cb`` (3,) and the cross-covariance
+    ``H`` = sum w (a - ca)(b - cb)^T (3, 3) (any positive scale): for sums taken in blocks."""
     U, _, Vt = np.linalg.svd(H)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     R = Vt.T @ D @ U.T

@@ -17,6 +17,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from fusionctl.core.memory import release_free_memory
 from fusionctl.core.timing.clock import (
     UNCERTAINTY_TARGET_S, ClockEstimate, TimingConfig, match_confidence,
 )
@@ -187,6 +188,7 @@ def _estimate_clock(t_ref: np.ndarray, t_dev: np.ndarray, signals: dict[str, np.
     else:
         details["rms_m"] = float(np.sqrt((res * res).sum(axis=1).mean()))
     del y, res, rn
+    release_free_memory()    # the outlier pass's residuals (docs/timing.md, "Memory")
     if corr < min_correlation:
         return fail(f"no consistent match: the best clock explains only {100 * corr ** 2:.0f} % of the "
                     f"{label}'s variance", **details)

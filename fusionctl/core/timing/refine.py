@@ -12,7 +12,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy import fft as sp_fft
 
-from fusionctl.core.registration import rigid_fit
+from fusionctl.core.memory import release_free_memory
+from fusionctl.core.registration import rigid_fit, rigid_from_moments
 from fusionctl.core.timing.gauss_newton import minimise
 from fusionctl.core.timing.spline import KnotSpline
 
@@ -119,10 +120,19 @@ class ClockProblem:
         """``fit_nuisance`` at (offset_s, drift_ppm) from the spline's values in blocks, and what
         the projection needs: per channel (pseudo-inverse, normal matrix) of the gain model,
         or the rigid model's centre (the prediction's mean, rotated)."""
-        if self.nuisance == "rigid":    # Kabsch needs the centred points: (N, 3), not (N, Q)
-            p = self.predict(offset_s, drift_ppm, t)[:, :, 0]
-            params = self.fit_nuisance(p[:, :, None], y)
-            return params, params[0] @ p.mean(axis=0)
+        if self.nuisance == "rigid":    # Kabsch's moments about the first block's mean, then centred
+            cb = y.mean(axis=0)
+            a0, sa, sb, H = None, np.zeros(3), np.zeros(3), np.zeros((3, 3))
+            for rows, pred, _ in self._blocks(offset_s, drift_ppm, t, False):
+                a = pred[:, :, 0]
+                a0 = a.mean(axis=0) if a0 is None else a0
+                da, db = a - a0, y[rows] - cb
+                sa += da.sum(axis=0)
+                sb += db.sum(axis=0)
+                H += da.T @ db
+            ca = a0 + sa / len(t)
+            T = rigid_from_moments(ca, cb, H - np.outer(sa / len(t), sb))
+            return (T[:3, :3], T[:3, 3]), T[:3, :3] @ ca
         grams = [_GainGram(self.k) for _ in range(self.channels)]
         for rows, pred, _ in self._blocks(offset_s, drift_ppm, t, False):
             for c, gram in enumerate(grams):
@@ -161,10 +171,11 @@ class ClockProblem:
         return r
 
     def sums(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None, fixed=None,
-             block_s: float | None = None) -> FitSums:
+             block_s: float | None = None, residual: bool = False):
         """``FitSums`` of the residuals and their exact Jacobian by (offset s, drift ppm), summed
         over blocks of samples (neither is ever held whole); ``block_s``: also the scores
-        J_b^T r_b per time block of ``block_s`` s.
+        J_b^T r_b per time block of ``block_s`` s; ``residual``: (FitSums, the (N, C) residual
+        that ``residual`` gives), from the same pass.
 
         The regressors' time derivatives are the spline's own; the nuisance refitted at every
         (offset, drift) (``fixed`` None) enters by variable projection: for the linear gain
@@ -176,12 +187,13 @@ class ClockProblem:
         """
         key = (float(offset_s).hex(), float(drift_ppm).hex())
         for k, m, f, s in self._sums:
-            if k == key and m is mask and f is fixed and (block_s is None or s[0] == block_s):
+            if k == key and m is mask and f is fixed and (block_s is None or s[0] == block_s) and not residual:
                 return s[1]
-        acc, W = self._accumulate(offset_s, drift_ppm, mask, fixed, block_s)
+        r = np.empty(self._rows(mask)[1].shape) if residual else None
+        acc, W = self._accumulate(offset_s, drift_ppm, mask, fixed, block_s, r)
         out = acc.total(W)
         self._sums = [(key, mask, fixed, (block_s, out)), *self._sums[:self.SUMS_MEMO - 1]]
-        return out
+        return (out, r) if residual else out
 
     def residual_jacobian(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None,
                           fixed=None) -> tuple[np.ndarray, np.ndarray]:
@@ -194,8 +206,9 @@ class ClockProblem:
             J[rows] = acc.jacobian(*acc.block(pred, slope, y[rows], t[rows])[1:], W)
         return self.residual(offset_s, drift_ppm, mask, fixed), J
 
-    def _accumulate(self, offset_s, drift_ppm, mask, fixed, block_s):
-        """The accumulated sums of every block and the projection's coefficients W."""
+    def _accumulate(self, offset_s, drift_ppm, mask, fixed, block_s, r_out=None):
+        """The accumulated sums of every block and the projection's coefficients W; ``r_out``
+        (N, C): receives the residuals."""
         t, y = self._rows(mask)
         if fixed is None:
             params, extra = self._nuisance(offset_s, drift_ppm, t, y)
@@ -203,9 +216,12 @@ class ClockProblem:
             params, extra = fixed, None
         acc = (_RigidSums if self.nuisance == "rigid" else _GainSums)(self, params, extra)
         block = None if block_s is None else np.floor((t - t[0]) / block_s).astype(np.int64)
-        acc.scores = None if block is None else int(block.max()) + 1
+        acc.n_blocks = 0 if block is None else int(block.max()) + 1
         for rows, pred, slope in self._blocks(offset_s, drift_ppm, t, True):
-            acc.add(*acc.block(pred, slope, y[rows], t[rows]), None if block is None else block[rows])
+            r, Jf, F = acc.block(pred, slope, y[rows], t[rows])
+            acc.add(r, Jf, F, None if block is None else block[rows])
+            if r_out is not None:
+                r_out[rows] = r
         return acc, acc.projection()
 
 
@@ -231,7 +247,7 @@ class _Sums:
         self.cost, self.n = 0.0, 0
         self.JJ, self.Jr = np.zeros((2, 2)), np.zeros(2)
         self.FJ, self.Fr = np.zeros((fields, 2)), np.zeros(fields)
-        self.scores: int | None = None      # the time blocks' count, then their sums
+        self.n_blocks = 0                   # time blocks of the scores (0: none asked for)
         self.blocks_Jr = self.blocks_Fr = None
 
     def add(self, r: np.ndarray, Jf: np.ndarray, F, block: np.ndarray | None) -> None:
@@ -243,15 +259,15 @@ class _Sums:
         self.JJ += Jf2.T @ Jf2
         row_Jr = np.einsum("ncp,nc->np", Jf, r)
         self.Jr += row_Jr.sum(axis=0)
-        row_Fr = self.add_fields(r, Jf, F)
+        row_Fr = self.add_fields(r, Jf, F, rows=block is not None)
         if block is not None:
             if self.blocks_Jr is None:
-                self.blocks_Jr = np.zeros((self.scores, 2))
-                self.blocks_Fr = np.zeros((self.scores, self.FJ.shape[0]))
+                self.blocks_Jr = np.zeros((self.n_blocks, 2))
+                self.blocks_Fr = np.zeros((self.n_blocks, self.FJ.shape[0]))
             for p in range(2):
-                self.blocks_Jr[:, p] += np.bincount(block, row_Jr[:, p], self.scores)
+                self.blocks_Jr[:, p] += np.bincount(block, row_Jr[:, p], self.n_blocks)
             for q in range(row_Fr.shape[1]):
-                self.blocks_Fr[:, q] += np.bincount(block, row_Fr[:, q], self.scores)
+                self.blocks_Fr[:, q] += np.bincount(block, row_Fr[:, q], self.n_blocks)
 
     def total(self, W: np.ndarray | None) -> FitSums:
         if W is None:
@@ -282,20 +298,23 @@ class _GainSums(_Sums):
         np.multiply(Jf[..., 0], w[:, None], out=Jf[..., 1])
         return r, Jf, (pred, slope, w)
 
-    def add_fields(self, r, Jf, F):
+    def add_fields(self, r, Jf, F, rows: bool):
+        """Add F^T Jf, F^T r and slopes^T [r, r w]; ``rows``: return each row's F^T r too."""
         pred, slope, w = F
         k1 = self.prob.k + 1
-        row_Fr = np.empty((len(r), self.FJ.shape[0]))
+        row_Fr = np.empty((len(r), self.FJ.shape[0])) if rows else None
         for c in range(self.prob.channels):
             at = slice(c * k1, c * k1 + self.prob.k)
             X = pred[:, c, :]
             self.FJ[at] += X.T @ Jf[:, c, :]
             self.FJ[at.stop] += Jf[:, c, :].sum(axis=0)
-            row_Fr[:, at] = X * r[:, c, None]
-            row_Fr[:, at.stop] = r[:, c]
+            self.Fr[at] += X.T @ r[:, c]
+            self.Fr[at.stop] += r[:, c].sum()
+            if rows:
+                row_Fr[:, at] = X * r[:, c, None]
+                row_Fr[:, at.stop] = r[:, c]
             rw = np.column_stack([r[:, c], r[:, c] * w])
             self.Sr[c] += slope[:, c, :].T @ rw
-        self.Fr += row_Fr.sum(axis=0)
         return row_Fr
 
     def gram(self) -> np.ndarray:
@@ -351,7 +370,8 @@ class _RigidSums(_Sums):
         q -= self.centre
         return r, Jf, q
 
-    def add_fields(self, r, Jf, d):
+    def add_fields(self, r, Jf, d, rows: bool):
+        """Add F^T Jf, F^T r and the moments of d; ``rows``: return each row's F^T r too."""
         for p in range(2):
             self.FJ[:3, p] += Jf[..., p].sum(axis=0)
             self.FJ[3:, p] += np.cross(d, Jf[..., p]).sum(axis=0)
@@ -359,7 +379,7 @@ class _RigidSums(_Sums):
         self.sd += d.sum(axis=0)
         row_Fr = np.concatenate([r, np.cross(d, r)], axis=1)
         self.Fr += row_Fr.sum(axis=0)
-        return row_Fr
+        return row_Fr if rows else None
 
     def gram(self) -> np.ndarray:
         """F^T F: translations N I, rotations tr(S) I - S, between them (e_j x sum d)_i."""
@@ -461,7 +481,7 @@ def refine(problem: ClockProblem, offset0: float, drift0: float, *, fit_drift: b
 def noise_scale(r: np.ndarray) -> tuple[float, float]:
     """Residual variance per element and the integrated autocorrelation time (samples, >= 1):
     1 + 2 x the sum of the normalised autocorrelation up to its first lag at or below 0, each
-    channel's by FFT (one real transform of the zero-padded channel: 3 arrays of its length)."""
+    channel's by FFT (one real transform of the zero-padded channel, squared in place)."""
     r = r.reshape(r.shape[0], -1)
     s2 = float(np.einsum("nc,nc->", r, r)) / r.size if r.size else 0.0
     tau = 1.0
@@ -470,9 +490,11 @@ def noise_scale(r: np.ndarray) -> tuple[float, float]:
         if e.size < 8 or not np.any(e):
             continue
         n = sp_fft.next_fast_len(2 * e.size - 1, real=True)
-        power = np.abs(sp_fft.rfft(e, n))
+        power = sp_fft.rfft(e, n)
+        del e
+        np.abs(power, out=power)        # |F|^2 in the transform's own array
         power *= power
-        ac = sp_fft.irfft(power, n)[:e.size]
+        ac = sp_fft.irfft(power, n)[:r.shape[0]]
         del power
         below = ac[1:] <= 0.0
         stop = int(np.argmax(below)) + 1 if below.any() else ac.size
@@ -492,12 +514,14 @@ def data_covariance(prob: ClockProblem, x: np.ndarray, inl: np.ndarray | None, f
     block). Neither alone was right on the simulated campaign; the larger was.
     """
     p = 2 if fit_drift else 1                # by (offset s, drift ppm)
-    s = prob.sums(x[0], x[1], inl, block_s=block_s)
+    s, r = prob.sums(x[0], x[1], inl, block_s=block_s, residual=True)
     A = s.A[:p, :p]
     Ai = np.linalg.inv(A)
     sums = s.scores[:, :p]
     sandwich = Ai @ (sums.T @ sums) @ Ai
-    s2, tau = noise_scale(prob.residual(x[0], x[1], inl))
+    s2, tau = noise_scale(r)
+    del r
+    release_free_memory()    # the transforms' arrays (28 MB at an hour) would stay in glibc's heap
     white = s2 * tau * Ai
     scale = np.sqrt(np.maximum(np.diag(sandwich), np.diag(white)) / np.maximum(np.diag(white), 1e-300))
     return A, white * np.outer(scale, scale)

@@ -96,8 +96,9 @@ def optical_signals(ref: ReferenceMotion, sensors: dict[int, tuple[str, np.ndarr
     """
     ks = sorted(sensors)
     names = kin.optical_names
-    cols_ref, cols_dev, oks, extra = [], [], [], []
-    for k in ks:
+    cols_ref, cols_dev, oks = [], [], []
+    extra = None      # (M, sensors, terms), filled sensor by sensor (a one-hour log: 43 MB a sensor)
+    for i, k in enumerate(ks):
         if k > len(names):
             raise AlignmentError(f"the optical stream has sensor {k} but tool '{kin.tool.name}' "
                                  f"describes {len(names)} optical sensors", column=f"velocity_{k}")
@@ -113,14 +114,17 @@ def optical_signals(ref: ReferenceMotion, sensors: dict[int, tuple[str, np.ndarr
         cols_ref.append(v_a)
         oks.append(ok_r)
         if cfg.optical_gain_model == "motion":
-            extra.append(terms)
+            if extra is None:
+                extra = np.empty((terms.shape[0], len(ks), terms.shape[1]))
+            extra[:, i, :] = terms
+        del terms
         kind, d = sensors[k]
         vd, okd = lowpass(t_dev, d, np.isfinite(d), cfg.optical_lowpass_hz, derivative=int(kind == "distance"))
         cols_dev.append(np.where(okd, vd, np.nan))
     s_dev = np.column_stack(cols_dev)
     valid = np.all(np.isfinite(s_dev), axis=1)
     return DeviceSignals(s_ref=np.column_stack(cols_ref), valid_ref=np.logical_and.reduce(oks), s_dev=s_dev,
-                         regressors_ref=np.stack(extra, axis=1) if extra else None,
+                         regressors_ref=extra,
                          valid_dev=valid, nuisance="gain", signed=False,
                          label="optical velocity along " + ", ".join(names[k - 1] for k in ks),
                          dev_motion=float(np.max(np.abs(s_dev[valid]), initial=0.0)), sensors=tuple(ks))
