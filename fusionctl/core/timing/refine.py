@@ -480,8 +480,8 @@ def refine(problem: ClockProblem, offset0: float, drift0: float, *, fit_drift: b
 
 def noise_scale(r: np.ndarray) -> tuple[float, float]:
     """Residual variance per element and the integrated autocorrelation time (samples, >= 1):
-    1 + 2 x the sum of the normalised autocorrelation up to its first lag at or below 0, each
-    channel's by FFT (one real transform of the zero-padded channel, squared in place)."""
+    1 + 2 x the sum of the normalised autocorrelation up to its first lag at or below 0, the
+    largest over the channels (``autocorrelation``)."""
     r = r.reshape(r.shape[0], -1)
     s2 = float(np.einsum("nc,nc->", r, r)) / r.size if r.size else 0.0
     tau = 1.0
@@ -489,17 +489,35 @@ def noise_scale(r: np.ndarray) -> tuple[float, float]:
         e = r[:, c] - r[:, c].mean()
         if e.size < 8 or not np.any(e):
             continue
-        n = sp_fft.next_fast_len(2 * e.size - 1, real=True)
-        power = sp_fft.rfft(e, n)
-        del e
-        np.abs(power, out=power)        # |F|^2 in the transform's own array
-        power *= power
-        ac = sp_fft.irfft(power, n)[:r.shape[0]]
-        del power
-        below = ac[1:] <= 0.0
+        lags = min(ACF_LAGS, e.size)
+        while True:       # lags doubled until the autocorrelation reaches 0 (or every lag)
+            ac = autocorrelation(e, lags)
+            below = ac[1:] <= 0.0
+            if below.any() or lags == e.size:
+                break
+            lags = min(2 * lags, e.size)
         stop = int(np.argmax(below)) + 1 if below.any() else ac.size
         tau = max(tau, 1.0 + 2.0 * float(ac[1:stop].sum()) / float(ac[0]))
     return s2, tau
+
+
+ACF_LAGS = 4096        # the autocorrelation's first lags computed (doubled while it stays positive)
+ACF_BLOCK = 1 << 16    # samples a block of its transforms (memory: a few MB, not the series' 3x)
+
+
+def autocorrelation(e: np.ndarray, lags: int) -> np.ndarray:
+    """sum_n e[n] e[n + k] for k < ``lags`` (``lags`` <= len(e)), by FFT over blocks of
+    ``ACF_BLOCK`` samples, each correlated with itself and the ``lags`` that follow it."""
+    n = e.size
+    size = sp_fft.next_fast_len(ACF_BLOCK + 2 * lags, real=True)
+    out = np.zeros(lags)
+    for a in range(0, n, ACF_BLOCK):
+        x = e[a:a + ACF_BLOCK]
+        y = e[a:a + ACF_BLOCK + lags]
+        spec = sp_fft.rfft(y, size)
+        spec *= np.conj(sp_fft.rfft(x, size))
+        out += sp_fft.irfft(spec, size)[:lags]
+    return out
 
 
 def data_covariance(prob: ClockProblem, x: np.ndarray, inl: np.ndarray | None, fit_drift: bool,

@@ -117,7 +117,7 @@ def optical_signals(ref: ReferenceMotion, sensors: dict[int, tuple[str, np.ndarr
             if extra is None:
                 extra = np.empty((terms.shape[0], len(ks), terms.shape[1]))
             extra[:, i, :] = terms
-        del terms
+        del p, R, v, terms     # before the next sensor's frame (a one-hour log: 260 MB)
         kind, d = sensors[k]
         vd, okd = lowpass(t_dev, d, np.isfinite(d), cfg.optical_lowpass_hz, derivative=int(kind == "distance"))
         cols_dev.append(np.where(okd, vd, np.nan))
