@@ -881,3 +881,29 @@ def test_gauss_newton_ends_where_scipy_least_squares_ends():
                             xtol=1e-10, ftol=1e-10, gtol=1e-10).x
         mine = minimise(normal, np.array([1.0, 0.1]), lo, hi, 1e-10)
         np.testing.assert_allclose(mine, ref, rtol=1e-6, atol=1e-8)
+
+
+def test_autocorrelation_time_from_the_first_lags_equals_the_full_autocorrelation(monkeypatch):
+    """noise_scale takes the autocorrelation over blocks and only up to its first lag at or
+    below 0 (doubling the lags while it stays positive): the same tau as the whole
+    autocorrelation's, on short and long-correlated residuals."""
+    import fusionctl.core.timing.refine as refine_mod
+    from scipy import signal
+
+    monkeypatch.setattr(refine_mod, "ACF_BLOCK", 1000)      # several blocks
+    monkeypatch.setattr(refine_mod, "ACF_LAGS", 16)         # and a few doublings
+    rng = np.random.default_rng(34)
+    e = rng.normal(size=4321)
+    direct = signal.correlate(e, e, mode="full", method="direct")[e.size - 1:]
+    np.testing.assert_allclose(refine_mod.autocorrelation(e, 300), direct[:300], atol=1e-9 * direct[0])
+    for width in (1, 9, 400):
+        r = np.column_stack([np.convolve(rng.normal(size=6000), np.ones(width) / width, "same"), rng.normal(size=6000)])
+        taus = []
+        for c in range(2):
+            x = r[:, c] - r[:, c].mean()
+            ac = signal.correlate(x, x, mode="full", method="direct")[x.size - 1:] / float(x @ x)
+            stop = int(np.flatnonzero(ac[1:] <= 0)[0]) + 1
+            taus.append(1.0 + 2.0 * ac[1:stop].sum())
+        s2, tau = refine_mod.noise_scale(r)
+        assert s2 == pytest.approx(float((r * r).mean()), rel=1e-12)
+        assert tau == pytest.approx(max(1.0, *taus), rel=1e-9)
