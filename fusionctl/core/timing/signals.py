@@ -109,15 +109,19 @@ def optical_signals(ref: ReferenceMotion, sensors: dict[int, tuple[str, np.ndarr
         # the gain falls with the speed across the axis and below the rated speed, and a
         # misaligned axis sees some of the motion across it (on a circle that term and a clock
         # offset look alike, so only the non-circular parts separate them)
-        v_a, terms = optical_regressors(v, R[:, :, 0], rated_speed_m_s=cfg.optical_rated_speed_m_s,
-                                        crosstalk=cfg.optical_crosstalk, normal=SHEET_NORMAL)
+        # optical_regressors works row by row: in blocks of rows (its temporaries: 5 arrays of (M, 3))
+        v_a = np.empty(v.shape[0])
+        for a in range(0, v.shape[0], POSE_BLOCK):
+            rows = slice(a, a + POSE_BLOCK)
+            v_a[rows], terms = optical_regressors(v[rows], R[rows, :, 0], rated_speed_m_s=cfg.optical_rated_speed_m_s,
+                                                  crosstalk=cfg.optical_crosstalk, normal=SHEET_NORMAL)
+            if cfg.optical_gain_model == "motion":
+                if extra is None:
+                    extra = np.empty((v.shape[0], len(ks), terms.shape[1]))
+                extra[rows, i, :] = terms
         cols_ref.append(v_a)
         oks.append(ok_r)
-        if cfg.optical_gain_model == "motion":
-            if extra is None:
-                extra = np.empty((terms.shape[0], len(ks), terms.shape[1]))
-            extra[:, i, :] = terms
-        del p, R, v, terms     # before the next sensor's frame (a one-hour log: 260 MB)
+        del p, R, v     # before the next sensor's frame (a one-hour log: 216 MB)
         kind, d = sensors[k]
         vd, okd = lowpass(t_dev, d, np.isfinite(d), cfg.optical_lowpass_hz, derivative=int(kind == "distance"))
         cols_dev.append(np.where(okd, vd, np.nan))
