@@ -887,8 +887,9 @@ def test_autocorrelation_time_from_the_first_lags_equals_the_full_autocorrelatio
     """noise_scale takes the autocorrelation over blocks and only up to its first lag at or
     below 0 (doubling the lags while it stays positive): the same tau as the whole
     autocorrelation's, on short and long-correlated residuals."""
-    import fusionctl.core.timing.refine as refine_mod
     from scipy import signal
+
+    import fusionctl.core.timing.refine as refine_mod
 
     monkeypatch.setattr(refine_mod, "ACF_BLOCK", 1000)      # several blocks
     monkeypatch.setattr(refine_mod, "ACF_LAGS", 16)         # and a few doublings

@@ -11,6 +11,7 @@ submodule runs this file first, so a re-export here would make every sibling imp
     conditioning  zero-phase low-pass and gridding of sampled signals
     xcorr         the coarse search: masked normalised cross-correlation, its peak
     spline        the fit's cubic spline of the reference (KnotSpline)
+    gauss_newton  the bounded Gauss-Newton minimiser on summed normal equations
     refine        the offset/drift least-squares fit and its uncertainty
     reference     the robot's TCP motion on a uniform grid (ReferenceMotion)
     signals       per-device signals against that motion (DeviceSignals)
