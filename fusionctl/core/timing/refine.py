@@ -259,14 +259,15 @@ class _Sums:
         self.JJ += Jf2.T @ Jf2
         row_Jr = np.einsum("ncp,nc->np", Jf, r)
         self.Jr += row_Jr.sum(axis=0)
-        row_Fr = self.add_fields(r, Jf, F, rows=block is not None)
+        # the projection's fields only when the nuisance is refitted (``extra``: what it needs)
+        row_Fr = None if self.extra is None else self.add_fields(r, Jf, F, rows=block is not None)
         if block is not None:
             if self.blocks_Jr is None:
                 self.blocks_Jr = np.zeros((self.n_blocks, 2))
                 self.blocks_Fr = np.zeros((self.n_blocks, self.FJ.shape[0]))
             for p in range(2):
                 self.blocks_Jr[:, p] += np.bincount(block, row_Jr[:, p], self.n_blocks)
-            for q in range(row_Fr.shape[1]):
+            for q in range(0 if row_Fr is None else row_Fr.shape[1]):
                 self.blocks_Fr[:, q] += np.bincount(block, row_Fr[:, q], self.n_blocks)
 
     def total(self, W: np.ndarray | None) -> FitSums:
