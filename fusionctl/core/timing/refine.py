@@ -240,7 +240,9 @@ class FitSums(NamedTuple):
 class _Sums:
     """Sums over blocks of the residuals r, the Jacobian Jf at fixed nuisance and the fields F
     of the nuisance's projection: the full Jacobian is J = Jf + F W, W (L, 2) known only once
-    every block is summed, so the sums are of Jf, F and r (J^T J = Jf^T Jf + Jf^T F W + ...)."""
+    every block is summed, so the sums are of Jf, F and r (J^T J = Jf^T Jf + Jf^T F W + ...).
+    ``params``: the nuisance's; ``extra``: what ``ClockProblem._nuisance`` gives beside it for
+    the projection, None when the nuisance is held (then J = Jf)."""
 
     def __init__(self, prob: ClockProblem, params, extra, fields: int):
         self.prob, self.params, self.extra = prob, params, extra
