@@ -183,7 +183,8 @@ def draw_dense_lines(series: dict) -> None:
 
     Why not lines: a series decimated to a minimum and a maximum per pixel column is vertical
     strokes a pixel apart, and Agg stroking 42 of them cost a third of an error figure's CPU;
-    the image is the same pixels (the strokes were drawn without anti-aliasing).
+    the image covers the same places, a pixel wide (the strokes, without anti-aliasing, were
+    one to two pixels wide).
     """
     for ax, lines in series.items():
         for t, y, _ in lines:

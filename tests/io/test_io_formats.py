@@ -160,3 +160,23 @@ def test_nothing_registered_says_how_to_register(with_entry_points):
 
 def test_installed_reuses_one_load_per_answer_of_the_registry():
     assert formats.installed() is formats.installed()
+
+
+def test_a_distributions_name_and_version_are_parsed_once_per_process():
+    """registry.distribution: every registry built reads a plugin's package; its METADATA is
+    parsed once (until registry.refresh)."""
+    class Dist:
+        version = "1.2.3"
+        reads = 0
+
+        @property
+        def metadata(self):
+            Dist.reads += 1
+            return {"Name": "fusionctl-acme"}
+
+    ep = SimpleNamespace(name="acme", value="acme:Reader", dist=Dist())
+    assert [registry.distribution(ep) for _ in range(3)] == [("fusionctl-acme", "1.2.3")] * 3
+    assert Dist.reads == 1
+    registry.refresh()
+    assert registry.distribution(ep) == ("fusionctl-acme", "1.2.3") and Dist.reads == 2
+    assert registry.distribution(SimpleNamespace(name="x", value="x:Y", dist=None)) == ("", "")
