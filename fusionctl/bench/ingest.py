@@ -358,9 +358,8 @@ PROFILE_POINTS = (
 # the one-hour profile: PROFILE_POINTS and, inside the clock fit, what one residual evaluation costs
 ONE_HOUR_PROFILE_POINTS = PROFILE_POINTS + (
     ("clock fit: spline values and slopes at the mapped times", "fusionctl.core.timing.refine", "KnotSpline.__call__"),
-    ("clock fit: nuisance fits (normal equations, rigid_fit)", "fusionctl.core.timing.refine",
-     "ClockProblem.fit_nuisance"),
-    ("clock fit: nuisance fits (normal equations, rigid_fit)", "fusionctl.core.timing.refine", "ClockProblem._nuisance"),
+    ("clock fit: nuisance fits (normal equations, block moments)", "fusionctl.core.timing.refine",
+     "ClockProblem._nuisance"),
     ("clock fit: residuals and Jacobian sums over blocks", "fusionctl.core.timing.refine", "ClockProblem._accumulate"),
     ("clock fit: residuals and Jacobian sums over blocks", "fusionctl.core.timing.refine", "ClockProblem.fit"),
     ("clock fit: residuals and Jacobian sums over blocks", "fusionctl.core.timing.refine", "ClockProblem.residual"),

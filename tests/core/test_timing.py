@@ -593,7 +593,7 @@ def test_residual_jacobian_is_the_derivative_of_the_refitted_residual(nuisance):
         fd = (prob.residual(o + ho, d + hd) - prob.residual(o - ho, d - hd)) / (2.0 * (ho + hd))
         assert np.abs(J[..., p] - fd).max() <= rtol * np.abs(fd).max()
         assert float((J[..., p] * r).sum()) == pytest.approx(float((fd * r).sum()), rel=1e-4, abs=1e-9)
-    held = prob.fit_nuisance(prob.predict(o, d), y)
+    held = prob.fit(o, d)[0]
     _, Jh = prob.residual_jacobian(o, d, fixed=held)
     fd = (prob.residual(o + 1e-6, d, None, held) - prob.residual(o - 1e-6, d, None, held)) / 2e-6
     assert np.abs(Jh[..., 0] - fd).max() <= 1e-5 * np.abs(fd).max()
@@ -839,7 +839,7 @@ def test_fit_sums_in_blocks_equal_the_sums_of_the_whole_jacobian(nuisance, monke
     basis, cols = regressor_basis(t_ref, s_ref, np.ones(t_ref.size, bool), extra)
     prob = ClockProblem(t_ref, basis, cols, t_dev, y, np.ones(t_dev.size, bool), 10.0, nuisance)
     mask = rng.uniform(size=t_dev.size) > 0.1
-    held = prob.fit_nuisance(prob.predict(0.0105, 20.0), y)
+    held = prob.fit(0.0105, 20.0)[0]
     for m, fixed in ((None, None), (mask, None), (mask, held)):
         r, J = prob.residual_jacobian(0.0105, 20.0, m, fixed)
         s = prob.sums(0.0105, 20.0, m, fixed, block_s=0.5)

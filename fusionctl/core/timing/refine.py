@@ -13,7 +13,7 @@ import numpy as np
 from scipy import fft as sp_fft
 
 from fusionctl.core.memory import release_free_memory
-from fusionctl.core.registration import rigid_fit, rigid_from_moments
+from fusionctl.core.registration import rigid_from_moments
 from fusionctl.core.timing.gauss_newton import minimise
 from fusionctl.core.timing.spline import KnotSpline
 
@@ -88,17 +88,6 @@ class ClockProblem:
         # np.take keeps C order (v[:, cols] would not, and the fit's sums then round differently)
         return np.take(values, self.cols, axis=1)
 
-    def fit_nuisance(self, pred: np.ndarray, y: np.ndarray):
-        """The nuisance parameters that fit ``y`` best given the regressors ``pred``: (R, t) of
-        ``rigid_fit``, or per channel the coefficients of its K regressors and its bias."""
-        if self.nuisance == "rigid":
-            T = rigid_fit(pred[:, :, 0], y)
-            return T[:3, :3], T[:3, 3]
-        grams = [_GainGram(self.k) for _ in range(self.channels)]
-        for c, gram in enumerate(grams):
-            gram.add(pred[:, c, :], y[:, c])
-        return np.array([gram.solve()[0] for gram in grams])
-
     def apply(self, pred: np.ndarray, params) -> np.ndarray:
         if self.nuisance == "rigid":
             R, t = params
@@ -117,9 +106,11 @@ class ClockProblem:
             yield (rows, *out) if slopes else (rows, out, None)
 
     def _nuisance(self, offset_s: float, drift_ppm: float, t: np.ndarray, y: np.ndarray):
-        """``fit_nuisance`` at (offset_s, drift_ppm) from the spline's values in blocks, and what
-        the projection needs: per channel (pseudo-inverse, normal matrix) of the gain model,
-        or the rigid model's centre (the prediction's mean, rotated)."""
+        """The nuisance parameters that fit ``y`` best at (offset_s, drift_ppm), from the spline's
+        values in blocks: (R, t) of the rigid model (``rigid_fit``'s, from block moments), or
+        per channel the coefficients of its K regressors and its bias; and what the projection
+        needs: per channel (pseudo-inverse, normal matrix) of the gain model, or the rigid
+        model's centre (the prediction's mean, rotated)."""
         if self.nuisance == "rigid":    # Kabsch's moments about the first block's mean, then centred
             cb = y.mean(axis=0)
             a0, sa, sb, H = None, np.zeros(3), np.zeros(3), np.zeros((3, 3))
@@ -144,10 +135,14 @@ class ClockProblem:
         """(nuisance parameters, (N, C) residual) at (offset_s, drift_ppm), from blocks."""
         t, y = self._rows(mask)
         params = self._nuisance(offset_s, drift_ppm, t, y)[0]
+        return params, self._residual_with(offset_s, drift_ppm, t, y, params)
+
+    def _residual_with(self, offset_s: float, drift_ppm: float, t: np.ndarray, y: np.ndarray, params):
+        """(N, C) ``y`` minus the model with the nuisance ``params``, from blocks."""
         r = np.empty(y.shape)
         for rows, pred, _ in self._blocks(offset_s, drift_ppm, t, False):
             r[rows] = y[rows] - self.apply(pred, params)
-        return params, r
+        return r
 
     def residual(self, offset_s: float, drift_ppm: float, mask: np.ndarray | None = None,
                  fixed=None) -> np.ndarray:
@@ -161,10 +156,7 @@ class ClockProblem:
         if fixed is None:
             r = self.fit(offset_s, drift_ppm, mask)[1]
         else:
-            t, y = self._rows(mask)
-            r = np.empty(y.shape)
-            for rows, pred, _ in self._blocks(offset_s, drift_ppm, t, False):
-                r[rows] = y[rows] - self.apply(pred, fixed)
+            r = self._residual_with(offset_s, drift_ppm, *self._rows(mask), fixed)
         r.flags.writeable = False
         if r.nbytes <= self.MEMO_BYTES:
             self._residuals = [(key, mask, fixed, r), *self._residuals[:self.MEMO - 1]]
