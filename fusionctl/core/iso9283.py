@@ -226,10 +226,7 @@ def _outward_deviation(x: np.ndarray, path: np.ndarray, n_o: np.ndarray) -> np.n
         foot = aw[None] + w[..., None] * sw[None]
         j = np.argmin(np.linalg.norm(xb[:, None, :] - foot, axis=2), axis=1)
         foot_all[k0:k0 + len(xb)] = foot[np.arange(len(xb)), j]
-    out = np.empty(len(x))
-    for k0 in range(0, len(x), 256):
-        out[k0:k0 + 256] = (x[k0:k0 + 256] - foot_all[k0:k0 + 256]) @ n_o
-    return out
+    return (x - foot_all) @ n_o
 
 
 def _segment_windows(x: np.ndarray, a: np.ndarray, longest: float) -> tuple[np.ndarray, np.ndarray]:
@@ -376,9 +373,8 @@ def _commanded_geometry(cmd: np.ndarray, *, station_spacing_m: float, corner_exc
 
 def _repetition_timing(geo: _CommandedGeometry, ct: np.ndarray, cx: np.ndarray) -> _RepetitionTiming:
     s_j = arc_length(cx)
-    total = geo.total
-    t_st = _time_at_arc(ct, s_j, geo.stations * (s_j[-1] / total) if total > 0 else geo.stations)
-    scale = s_j[-1] / total if total > 0 else 1.0
+    scale = s_j[-1] / geo.total if geo.total > 0 else 1.0
+    t_st = _time_at_arc(ct, s_j, geo.stations * scale)
     windows = [(_time_at_arc(ct, s_j, np.array([(c.s_m - c.leg_in_m / 2) * scale]))[0],
                 _last_time(ct, s_j, np.array([(c.s_m + c.leg_out_m / 2) * scale]))[0]) for c in geo.corners]
     return _RepetitionTiming(station_t=t_st, corner_windows=windows)
