@@ -421,7 +421,7 @@ def path_characteristics(cmd_t_s: np.ndarray, cmd_xyz: np.ndarray,
                                             lambda: _repetition_timing(geo, ct, cx))
         return timings[id(ct), id(cx)]
 
-    corners, total = geo.corners, geo.total
+    corners = geo.corners
     points, normals, stations = geo.points, geo.normals, geo.stations
 
     # --- AT / RT in normal planes ---------------------------------------------------
